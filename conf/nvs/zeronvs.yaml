@@ -1,0 +1,2 @@
+name: zeronvs
+checkpoint: null   # path to the user's zeronvs.ckpt (never downloaded)

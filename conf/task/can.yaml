@@ -1,0 +1,2 @@
+name: can
+env_name: PickPlaceCan

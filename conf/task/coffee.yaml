@@ -1,0 +1,3 @@
+name: coffee
+env_name: Coffee
+pred_horizon: 32

@@ -1,0 +1,2 @@
+name: lift
+env_name: Lift

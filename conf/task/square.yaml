@@ -1,0 +1,2 @@
+name: square
+env_name: NutAssemblySquare

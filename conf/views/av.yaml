@@ -1,0 +1,5 @@
+# Agent view only: the policy has one image encoder; the in-hand camera is never rendered.
+name: av
+policy_cameras: [agentview]
+render_cameras: [agentview]
+in_hand_source: none

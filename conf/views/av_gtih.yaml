@@ -1,0 +1,5 @@
+# Agent view + the real (rendered) in-hand view.
+name: av_gtih
+policy_cameras: [agentview, robot0_eye_in_hand]
+render_cameras: [agentview, robot0_eye_in_hand]
+in_hand_source: render

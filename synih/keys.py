@@ -43,3 +43,6 @@ def fovy_key(camera: str) -> tuple[str, str, str]:
 T_AV_IH = ("camera", "T_av_ih")
 
 ACTION = "action"
+# The chunk of actions the policy asks the env to execute (TorchRL's MultiAction chunk key):
+# [*B, n_action_steps, action_dim].
+ACTION_CHUNK = "action_chunk"

@@ -1,0 +1,75 @@
+"""Artifacts cached by a hash of the config that produced them.
+
+A trained model lives in ``<root>/<kind>/<hash>/``; the hash covers only the config entries that
+change the artifact, so a sweep over ``views=av_gtih,av_synih`` trains the shared policy once.
+Building holds an exclusive file lock, so concurrent sweep jobs wait for each other instead of
+training the same entry twice; an entry counts as built only once its ``DONE`` marker exists,
+which is written last (a killed build leaves no marker and is redone).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+
+def config_hash(spec: dict[str, Any]) -> str:
+    """Stable 12-hex-digit hash of a JSON-serialisable dict (key order does not matter)."""
+    blob = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON so a reader never sees a partial file (tmp file in the same folder + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+@contextmanager
+def file_lock(path: Path) -> Iterator[None]:
+    """Exclusive advisory lock on ``path`` (created if missing), released on exit."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+class Artifact:
+    """One cache entry: ``root/kind/hash`` with the spec that defines it in ``spec.json``."""
+
+    def __init__(self, root: str | Path, kind: str, spec: dict[str, Any]):
+        self.spec = spec
+        self.hash = config_hash(spec)
+        self.dir = Path(root) / kind / self.hash
+        self.kind = kind
+
+    @property
+    def done(self) -> bool:
+        return (self.dir / "DONE").exists()
+
+    def build(self, fn: Callable[[Path], Any], force: bool = False) -> tuple[Path, bool]:
+        """Run ``fn(dir)`` unless the entry is built; returns (dir, built_now). Safe under
+        concurrent callers: the second waits on the lock, then finds the entry built."""
+        with file_lock(self.dir.parent / f"{self.hash}.lock"):
+            if self.done and not force:
+                return self.dir, False
+            self.dir.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(self.dir / "spec.json", self.spec)
+            fn(self.dir)
+            (self.dir / "DONE").touch()
+            return self.dir, True

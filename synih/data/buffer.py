@@ -1,0 +1,320 @@
+"""Training data from a demonstration file: an on-disk TorchRL storage, window sampling for the
+policy, frame sampling for NVS training, and normalization statistics.
+
+:func:`load_buffer` converts ``<task>/demos.hdf5`` once into ``<task>/demos.buffer/`` (one
+memory-mapped TensorDict per split, as TorchRL's own dataset classes store theirs) and reuses it
+while the source file's fingerprint (size, mtime, hash of attrs and masks) is unchanged. Frames
+are stored flat, episode after episode, under the keys of :mod:`synih.keys` (images uint8 CHW)
+plus ``schema.EPISODE`` (demo number) and ``schema.STEP`` (step in the demo). Nothing reads the
+whole image array into RAM: sampling gathers rows from the memmap.
+
+Consumers:
+- :class:`PolicyWindows` (policy): ``obs_horizon`` observations and ``pred_horizon`` actions per
+  sample, padded at episode edges like diffusion_policy's ``SequenceSampler``.
+- :meth:`DemoBuffer.nvs_frames` (NVS training): a ``TensorDictReplayBuffer`` of single frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from synih import keys
+from synih.data import schema
+from synih.data.hdf5 import open_dataset
+from synih.data.validate import dataset_error, open_h5
+
+BUFFER_VERSION = 1
+STAT_KEYS = (keys.ACTION,) + keys.PROPRIO_KEYS
+STATS = ("min", "max", "mean", "std")
+NVS_KEYS = (
+    keys.AV_IMAGE, keys.IH_IMAGE, keys.T_AV_IH,
+    keys.intrinsic_key(keys.AGENTVIEW), keys.intrinsic_key(keys.EYE_IN_HAND),
+    keys.fovy_key(keys.AGENTVIEW), keys.fovy_key(keys.EYE_IN_HAND),
+    schema.EPISODE, schema.STEP,
+)
+POLICY_OBS_KEYS = (keys.AV_IMAGE, keys.IH_IMAGE) + keys.PROPRIO_KEYS
+
+
+def buffer_dir(dataset_path) -> Path:
+    """Where the buffer of ``dataset_path`` lives: ``<dir>/<stem>.buffer`` (demos.hdf5 -> demos.buffer)."""
+    p = Path(dataset_path)
+    return p.with_name(p.stem + ".buffer")
+
+
+def fingerprint(dataset_path) -> dict:
+    """Identity of a source file: size, mtime and a hash of its attrs, demo lengths and masks."""
+    p = Path(dataset_path)
+    st = p.stat()
+    h = hashlib.sha256()
+    with open_h5(p) as f:
+        data = f.get("data")
+        if data is None:
+            raise dataset_error(p, "data", "missing group")
+        for k in sorted(data.attrs):
+            h.update(f"{k}={data.attrs[k]}".encode())
+        for name in schema.sorted_demo_names(data.keys()):
+            h.update(f"{name}:{data[name].attrs.get('num_samples')}".encode())
+            h.update(hashlib.sha256(str(data[name].attrs.get("model_file", "")).encode()).digest())
+        for m in sorted(f.get("mask", {}).keys()):
+            h.update(f"mask/{m}=".encode() + b",".join(f["mask"][m][()]))
+    return {"version": BUFFER_VERSION, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "attrs_sha256": h.hexdigest()}
+
+
+def _episode_td(reader, name: str) -> TensorDict:
+    td = reader.tensordict(name)
+    n = td.batch_size[0]
+    td.set(schema.EPISODE, torch.full((n,), schema.demo_index(name), dtype=torch.int64))
+    td.set(schema.STEP, torch.arange(n, dtype=torch.int64))
+    return td
+
+
+def _stats(frames: TensorDict) -> dict:
+    """{"min"|"max"|"mean"|"std": nested {key parts: list}, "count": N} of ``STAT_KEYS``."""
+    out = {s: {} for s in STATS}
+    for k in STAT_KEYS:
+        x = frames.get(k).as_subclass(torch.Tensor).double()
+        vals = {"min": x.amin(0), "max": x.amax(0), "mean": x.mean(0), "std": x.std(0, correction=0)}
+        *head, last = (k,) if isinstance(k, str) else k
+        for s in STATS:
+            d = out[s]
+            for part in head:
+                d = d.setdefault(part, {})
+            d[last] = vals[s].float().tolist()
+    out["count"] = int(frames.batch_size[0])
+    return out
+
+
+def build_buffer(dataset_path, out_dir=None) -> Path:
+    """Convert ``dataset_path`` (validated) into a buffer directory; atomic (tmp dir + rename).
+
+    Layout: ``train/`` and ``valid/`` memmap TensorDicts [frames], ``stats.json`` (min/max/mean/
+    std of actions and proprio over the train split), ``fingerprint.json``.
+    """
+    src = Path(dataset_path)
+    out = Path(out_dir) if out_dir is not None else buffer_dir(src)
+    fp = fingerprint(src)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        with open_dataset(src) as reader:
+            for split in schema.MASKS:
+                names = reader.mask(split)
+                if not names:
+                    continue
+                total = sum(reader.num_samples[n] for n in names)
+                frames, pos = None, 0
+                for name in names:
+                    td = _episode_td(reader, name)
+                    if frames is None:
+                        frames = td[0].expand(total).memmap_like(tmp / split)
+                    frames[pos : pos + td.batch_size[0]] = td
+                    pos += td.batch_size[0]
+                if split == "train":
+                    stats = _stats(frames)
+                del frames
+            if not reader.mask("train"):
+                raise dataset_error(src, "mask/train", "empty: no demos to train on")
+        (tmp / "stats.json").write_text(json.dumps(stats))
+        (tmp / "fingerprint.json").write_text(json.dumps(fp))
+        if out.exists():
+            trash = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
+            os.replace(out, trash)
+            shutil.rmtree(trash, ignore_errors=True)
+        try:
+            os.replace(tmp, out)
+        except OSError:  # another process built the same buffer meanwhile: keep theirs if current
+            if not (out / "fingerprint.json").exists() or json.loads((out / "fingerprint.json").read_text()) != fp:
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def load_buffer(dataset_path, out_dir=None, rebuild: bool = False) -> "DemoBuffer":
+    """The :class:`DemoBuffer` of ``dataset_path``, (re)built if missing, stale or ``rebuild``."""
+    out = Path(out_dir) if out_dir is not None else buffer_dir(dataset_path)
+    fp_file = out / "fingerprint.json"
+    stale = rebuild or not fp_file.exists()
+    if not stale:
+        try:
+            stale = json.loads(fp_file.read_text()) != fingerprint(dataset_path)
+        except ValueError:
+            stale = True
+    if stale:
+        build_buffer(dataset_path, out)
+    return DemoBuffer(out)
+
+
+def episode_bounds(episode: torch.Tensor) -> torch.Tensor:
+    """[E, 2] (start, end) rows of the runs of equal values in a flat episode-id column [N]."""
+    ep = torch.as_tensor(episode)
+    change = torch.nonzero(ep[1:] != ep[:-1]).flatten() + 1
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), change])
+    ends = torch.cat([change, torch.tensor([ep.numel()])])
+    return torch.stack([starts, ends], -1)
+
+
+class DemoBuffer:
+    """A built buffer directory: memmap frames per split, episode bounds and normalization stats."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        if not (self.path / "fingerprint.json").exists():
+            raise FileNotFoundError(f"{self.path}: not a demo buffer (no fingerprint.json); use load_buffer()")
+        self.splits = tuple(s for s in schema.MASKS if (self.path / s / "meta.json").exists())
+        self._frames = {s: TensorDict.load_memmap(self.path / s) for s in self.splits}
+        self.stats_dict = json.loads((self.path / "stats.json").read_text())
+
+    def frames(self, split: str = "train") -> TensorDict:
+        """All frames of ``split`` as a memmap TensorDict [N] (no data is read until indexed)."""
+        if split not in self._frames:
+            raise KeyError(f"{self.path}: split {split!r} is empty or missing (have {self.splits})")
+        return self._frames[split]
+
+    def episodes(self, split: str = "train") -> torch.Tensor:
+        """[E, 2] flat (start, end) of each episode in ``split``."""
+        return episode_bounds(self.frames(split).get(schema.EPISODE).as_subclass(torch.Tensor))
+
+    def stats(self) -> TensorDict:
+        """TensorDict with sub-tensordicts "min", "max", "mean", "std" over the train split, each
+        holding ``keys.ACTION`` and the proprio keys (float32, per dimension)."""
+        return TensorDict(
+            {s: TensorDict.from_dict(self.stats_dict[s]).apply(lambda x: x.float()) for s in STATS}, batch_size=[]
+        )
+
+    def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None) -> TensorDictReplayBuffer:
+        """Replay buffer of single frames for NVS training: ``NVS_KEYS`` of the same frame, [B]."""
+        storage = TensorStorage(self.frames(split).select(*NVS_KEYS))
+        return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size, generator=generator)
+
+    def policy_windows(self, split: str = "train", batch_size: int = 64, obs_horizon: int = 2,
+                       pred_horizon: int = 16, action_horizon: int = 8, obs_keys=POLICY_OBS_KEYS,
+                       generator=None) -> "PolicyWindows":
+        """Window sampler for the policy (see :class:`PolicyWindows`)."""
+        sampler = WindowSampler(self.episodes(split), obs_horizon, pred_horizon, action_horizon)
+        return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator)
+
+
+class WindowSampler(Sampler):
+    """TorchRL sampler of windows inside one episode, padded at the edges like diffusion_policy.
+
+    A window starts at episode-local step ``s`` and covers steps ``s .. s + pred_horizon - 1``;
+    steps outside the episode are clamped to its first/last frame (repeat the first observation
+    for t < 0, the last action past the end). Starts range over
+    ``-(obs_horizon - 1) .. L - pred_horizon + action_horizon - 1`` (``pad_before = obs_horizon - 1``,
+    ``pad_after = action_horizon - 1``), at least one start per episode.
+    ``sample`` returns flat storage indices [B, pred_horizon]; with a ``TensorDictReplayBuffer``
+    this yields [B, pred_horizon] windows of every key (use :class:`PolicyWindows` to read images
+    of the ``obs_horizon`` observation frames only).
+    """
+
+    def __init__(self, episodes: torch.Tensor, obs_horizon: int = 2, pred_horizon: int = 16, action_horizon: int = 8):
+        super().__init__()
+        if not 1 <= obs_horizon <= pred_horizon:
+            raise ValueError(f"obs_horizon={obs_horizon}, pred_horizon={pred_horizon}: expected 1 <= obs_horizon <= pred_horizon")
+        if not 1 <= action_horizon <= pred_horizon - obs_horizon + 1:
+            raise ValueError(f"action_horizon={action_horizon}: expected 1 <= action_horizon <= pred_horizon - obs_horizon + 1")
+        episodes = torch.as_tensor(episodes, dtype=torch.long)
+        if episodes.ndim != 2 or episodes.shape[-1] != 2 or len(episodes) == 0 or (episodes[:, 1] <= episodes[:, 0]).any():
+            raise ValueError(f"episodes: expected [E >= 1, 2] non-empty (start, end) rows, got {tuple(episodes.shape)}")
+        self.obs_horizon, self.pred_horizon, self.action_horizon = obs_horizon, pred_horizon, action_horizon
+        rows = []
+        for start, end in episodes.tolist():
+            length = end - start
+            lo = -(obs_horizon - 1)
+            hi = max(lo, length - pred_horizon + action_horizon - 1)
+            s = torch.arange(lo, hi + 1)
+            rows.append(torch.stack([torch.full_like(s, start), torch.full_like(s, end), s], -1))
+        self.windows = torch.cat(rows)  # [W, 3]: episode start, episode end, local window start
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def window_index(self, w: torch.Tensor) -> torch.Tensor:
+        """Flat storage indices [len(w), pred_horizon] of windows ``w`` (rows of ``self.windows``)."""
+        start, end, s = self.windows[w].unbind(-1)
+        t = s[:, None] + torch.arange(self.pred_horizon)
+        return torch.minimum(torch.clamp(t, min=0) + start[:, None], end[:, None] - 1)
+
+    def sample(self, storage, batch_size: int):
+        w = torch.randint(len(self.windows), (batch_size,), generator=getattr(self, "_rng", None))
+        return self.window_index(w), {}
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        pass
+
+    def loads(self, path):
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        pass
+
+
+class PolicyWindows:
+    """Policy batches from memmap frames: TensorDict [B] with each of ``obs_keys`` as
+    [B, obs_horizon, ...] (images uint8 CHW), ``keys.ACTION`` [B, pred_horizon, A], and
+    ``schema.EPISODE`` / ``schema.STEP`` [B] of the current (last observed) frame.
+
+    ``ACTION[:, k]`` is the action at step ``t - obs_horizon + 1 + k`` where ``t`` is the current
+    step: the first ``obs_horizon - 1`` actions are the past ones (diffusion_policy's layout).
+    Only the observation frames' images are read from disk.
+    """
+
+    def __init__(self, frames: TensorDict, sampler: WindowSampler, batch_size: int = 64,
+                 obs_keys=POLICY_OBS_KEYS, generator: torch.Generator | None = None):
+        missing = [k for k in obs_keys if k not in frames.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"PolicyWindows: obs keys {missing} not in the buffer")
+        if batch_size < 1:
+            raise ValueError(f"batch_size={batch_size}: expected >= 1")
+        self.frames, self.sampler, self.batch_size = frames, sampler, batch_size
+        self.obs_keys = tuple(obs_keys)
+        self.in_keys = self.obs_keys + (keys.ACTION,)
+        self.out_keys = self.in_keys + (schema.EPISODE, schema.STEP)
+        self.sampler._rng = generator
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def gather(self, index: torch.Tensor) -> TensorDict:
+        """Batch for flat window indices [B, pred_horizon] (from :meth:`WindowSampler.window_index`)."""
+        b = index.shape[0]
+        obs_idx = index[:, : self.sampler.obs_horizon]
+        out = TensorDict({}, batch_size=[b])
+        flat = obs_idx.reshape(-1)
+        for k in self.obs_keys:
+            x = self.frames.get(k)[flat]
+            out.set(k, x.reshape(b, self.sampler.obs_horizon, *x.shape[1:]))
+        out.set(keys.ACTION, self.frames.get(keys.ACTION)[index.reshape(-1)].reshape(b, index.shape[1], -1))
+        cur = obs_idx[:, -1]
+        out.set(schema.EPISODE, self.frames.get(schema.EPISODE)[cur].as_subclass(torch.Tensor))
+        out.set(schema.STEP, self.frames.get(schema.STEP)[cur].as_subclass(torch.Tensor))
+        return out.apply(lambda x: x.as_subclass(torch.Tensor))
+
+    def window(self, w) -> TensorDict:
+        """The ``w``-th windows deterministically (int or LongTensor [B])."""
+        w = torch.as_tensor(w, dtype=torch.long).reshape(-1)
+        return self.gather(self.sampler.window_index(w))
+
+    def sample(self, batch_size: int | None = None) -> TensorDict:
+        index, _ = self.sampler.sample(None, batch_size or self.batch_size)
+        return self.gather(index)
+
+    def __iter__(self):
+        while True:
+            yield self.sample()

@@ -1,0 +1,100 @@
+"""Re-render a demonstration file from its ``states`` into our schema (images + camera poses).
+
+For robomimic files that carry ``states`` and ``model_file`` but no images (the public
+``low_dim`` files) or for re-rendering our own files at another resolution. Like robomimic's
+``dataset_states_to_obs.py``: per demo, rebuild the sim from ``model_file``, then set each
+flattened state, forward and render. Demos are rendered in parallel worker processes (spawn,
+one env per process); the parent writes them in order through the crash-safe DemoWriter,
+keeping each demo's name, its ``mask/train`` / ``mask/valid`` split, actions, states, rewards,
+dones and, where the source has them, its proprio observations.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from synih.data import schema
+from synih.data.collect import env_config_from_env_args
+from synih.data.hdf5 import DemoWriter, Episode, open_dataset
+
+_WORKER: dict = {}
+
+
+def _init(config, src_path: str) -> None:
+    torch.set_num_threads(1)
+    try:  # a raising Pool initializer makes the pool respawn workers forever: report it instead
+        from synih.envs import make_env
+
+        _WORKER.update(env=make_env(config), src=open_dataset(src_path, require_rendered=False))
+    except Exception as e:
+        _WORKER["error"] = f"{type(e).__name__}: {e}"
+
+
+def render_demo(env, ep: Episode) -> Episode:
+    """``ep`` with every rendered field (images, camera poses) replayed from its states in ``env``;
+    proprio is kept from ``ep`` where present, else taken from the replay."""
+    frames = [env.reset_to_state(s, model_file=ep.model_file if t == 0 else None) for t, s in enumerate(ep.states)]
+    obs = schema.tensordict_to_obs(torch.stack(frames))
+    for f in schema.PROPRIO_FIELDS:
+        if f.name in ep.obs:
+            obs[f.name] = np.asarray(ep.obs[f.name], dtype=f.dtype)
+    return Episode(actions=ep.actions, states=ep.states, rewards=ep.rewards, dones=ep.dones, obs=obs,
+                   model_file=ep.model_file, attrs=ep.attrs)
+
+
+def _render(name: str):
+    if "error" in _WORKER:
+        raise RuntimeError(f"rerender worker could not start: {_WORKER['error']}")
+    src = _WORKER["src"]
+    return name, render_demo(_WORKER["env"], src.episode(name, fields=schema.DEMO_FIELDS + schema.PROPRIO_FIELDS))
+
+
+class _Serial:
+    def imap(self, fn, it):
+        return map(fn, it)
+
+    def terminate(self):
+        for k in ("src", "env"):
+            if k in _WORKER:
+                _WORKER[k].close()
+        _WORKER.clear()
+
+    join = lambda self: None
+
+
+def rerender(src_path, dst_path, image_size: int = 84, workers: int = 2, *, compression: str | None = "gzip",
+             progress: bool = True) -> dict:
+    """Write ``dst_path``: ``src_path``'s demos with images and camera poses rendered at
+    ``image_size`` (square) from their states. ``workers`` processes (0: this process).
+    Returns {"demos", "seconds", "seconds_per_demo"}. ``dst_path`` must differ from ``src_path``.
+    """
+    from tqdm.auto import tqdm
+
+    src_path, dst_path = Path(src_path), Path(dst_path)
+    if src_path.resolve() == dst_path.resolve():
+        raise ValueError(f"rerender: dst_path {dst_path} must differ from src_path")
+    with open_dataset(src_path, require_rendered=False) as src:
+        env_args, demos = src.env_args, list(src.demos)
+        valid = set(src.mask("valid"))
+    config = env_config_from_env_args(env_args, image_size)
+    t0 = time.perf_counter()
+    if workers == 0:
+        _init(config, str(src_path))
+        pool = _Serial()
+    else:
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(config, str(src_path)))
+    try:
+        with DemoWriter(dst_path, env_args, compression=compression) as writer:
+            for name, ep in tqdm(pool.imap(_render, demos), total=len(demos), desc="rerender", unit="demo",
+                                 disable=not progress):
+                writer.add(ep, name=name, split="valid" if name in valid else "train")
+    finally:
+        pool.terminate()
+        pool.join()
+    dt = time.perf_counter() - t0
+    return {"demos": len(demos), "seconds": dt, "seconds_per_demo": dt / len(demos)}

@@ -1,0 +1,177 @@
+"""Scripted experts for our MimicGen-style tasks (Coffee, MugCleanup), in the registry style of
+``synih.envs.experts``: ``make_expert("Coffee", rng)`` / ``make_expert("MugCleanup", rng)`` once
+this module is imported.
+
+Both are ``WaypointExpert``s over the OSC pose controller with the gripper pointing down; every
+target is recomputed each step from the true simulator poses (pod, holder frame, lid, drawer
+slide, mug), written in the prop's local frame and mapped to the world with its pose.
+
+- Coffee: grasp the pod, carry it over the holder (correcting for the pod's own offset in the
+  grasp), lower it into the ring and let go, then, with closed fingers, come down behind the
+  open lid and sweep it past vertical toward the holder; gravity closes it.
+- MugCleanup: drop the closed fingers into the drawer pull's gap and pull the drawer out, grasp
+  the mug across its body (fingers perpendicular to the handle), set it on the tray bottom,
+  then hook the pull again and push the drawer shut.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from synih.envs.experts.base import CLOSED, OPEN, Phase, Target, WaypointExpert, eef_pose, nearest_equivalent, yaw_of
+from synih.envs.experts.registry import register_expert
+
+
+def _frame(env, body_id: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """World origin (3,), rotation (3, 3) and yaw (rad) of a prop's body frame."""
+    p = env.sim.data.body_xpos[body_id].copy()
+    R = env.sim.data.body_xmat[body_id].reshape(3, 3).copy()
+    return p, R, yaw_of(R)
+
+
+@register_expert("Coffee")
+class CoffeeExpert(WaypointExpert):
+    env_name = "Coffee"
+    hover_range = (0.09, 0.13)  # high enough that the approach never clips the 4 cm pod
+    grasp_offset_max = np.array([0.002, 0.002, 0.003])
+
+    def _setup(self, env) -> None:
+        g = env.geometry
+        self.g = g
+        _, _, m_yaw = _frame(env, env.holder_body_id)
+        # The pod is round: grasp with the fingers closing along the machine's x axis.
+        self.yaw = nearest_equivalent(m_yaw, self._eef_yaw(env), np.pi)
+        self.carry_z = g.holder_top_z + 2 * g.pod_half_height + 0.03 + self.style.lift  # pod bottom height
+        self.release_z = float(self.rng.uniform(0.004, 0.012))  # pod bottom above the floor at release
+        self.push_z = float(self.rng.uniform(0.125, 0.14))  # fingertip height behind the lid (local)
+        self.push_end_y = g.hinge_y - float(self.rng.uniform(0.015, 0.03))
+
+    # -- geometry -------------------------------------------------------------------------
+    def _m(self, env, local) -> np.ndarray:
+        """World position of a point given in the machine frame."""
+        p, R, _ = _frame(env, env.holder_body_id)
+        return p + R @ np.asarray(local, dtype=float)
+
+    def _pod(self, env) -> np.ndarray:
+        return env.sim.data.body_xpos[env.pod_body_id] + self.style.grasp_offset
+
+    def _carry_pod(self, env, bottom_z: float, grip: float) -> Target:
+        """Gripper target putting the pod's bottom centre on the holder axis at height bottom_z."""
+        bottom, _ = env.pod_axis_points()
+        goal = self._m(env, (0.0, 0.0, bottom_z))
+        return self._carry(env, bottom, 0.0, goal, 0.0, None, grip)
+
+    def _phases(self, env) -> list[Phase]:
+        s, g, yaw = self.style, self.g, self.yaw
+        grasp_dz = 0.004
+        push_y0 = g.hinge_y + 0.5 * 2 * g.lid_half[1] + 0.035  # behind the open lid's free edge
+        return [
+            Phase("approach", lambda e: Target(self._pod(e) + [0, 0, s.hover], yaw, OPEN), pos_tol=0.02),
+            Phase("descend", lambda e: Target(self._pod(e) + [0, 0, grasp_dz], yaw, OPEN), pos_tol=0.005),
+            Phase("grasp", lambda e: Target(self._pod(e) + [0, 0, grasp_dz], yaw, CLOSED), pos_tol=1.0,
+                  min_steps=10),
+            Phase("lift", lambda e: Target(np.r_[self._pod(e)[:2], self._m(e, (0, 0, self.carry_z + 0.02))[2]],
+                                           yaw, CLOSED), pos_tol=0.02),
+            Phase("move", lambda e: self._carry_pod(e, g.floor_z + self.carry_z, CLOSED), pos_tol=0.004,
+                  yaw_tol=np.pi, max_steps=100),
+            Phase("insert", lambda e: self._carry_pod(e, g.floor_z + self.release_z, CLOSED), pos_tol=0.003,
+                  yaw_tol=np.pi, max_steps=30),
+            Phase("release", lambda e: self._hold(e, OPEN), pos_tol=1.0, yaw_tol=np.pi, min_steps=15),
+            Phase("rise", lambda e: Target(np.r_[eef_pose(e)[0][:2], self._m(e, (0, 0, 0.25))[2]], yaw, OPEN),
+                  pos_tol=0.03, yaw_tol=np.pi),
+            Phase("behind_lid", lambda e: Target(self._m(e, (0, push_y0, 0.25)), yaw, CLOSED), pos_tol=0.015),
+            Phase("lower_behind", lambda e: Target(self._m(e, (0, push_y0, self.push_z)), yaw, CLOSED),
+                  pos_tol=0.008),
+            Phase("push", lambda e: Target(self._m(e, (0, self.push_end_y, self.push_z)), yaw, CLOSED),
+                  pos_tol=0.008, max_steps=100),
+            Phase("retreat", lambda e: Target(self._m(e, (0, g.hinge_y + 0.06, 0.25)), yaw, CLOSED),
+                  pos_tol=0.02, yaw_tol=np.pi),
+        ]
+
+
+@register_expert("MugCleanup")
+class MugCleanupExpert(WaypointExpert):
+    env_name = "MugCleanup"
+    hover_range = (0.05, 0.09)
+    grasp_offset_max = np.array([0.002, 0.002, 0.004])
+
+    def _setup(self, env) -> None:
+        g = self.g = env.geometry
+        _, _, c_yaw = _frame(env, env.housing_body_id)
+        # Closed fingers side by side along the cabinet's y axis fit the pull's gap.
+        self.pull_yaw = nearest_equivalent(c_yaw + np.pi / 2, self._eef_yaw(env), np.pi)
+        self.gap_x = g.panel_front_x - g.pull_gap / 2  # pull gap centre, drawer frame
+        self.hook_z = g.pull_z - float(self.rng.uniform(0.0, 0.008))
+        self.open_x = self.gap_x - g.travel + float(self.rng.uniform(0.0, 0.01))  # cabinet frame
+        self.close_x = self.gap_x + 0.022
+        self.high_z = 2 * g.housing_half[2] + 0.09 + self.style.lift
+        self.carry_z = g.panel_top_z + 0.03 + self.style.lift  # mug bottom, clear of the front panel
+        self.place_z = g.drawer_bottom_z + float(self.rng.uniform(0.003, 0.01))
+        self.place_offset = self.rng.uniform(-0.01, 0.01, 2)
+
+    # -- geometry -------------------------------------------------------------------------
+    def _c(self, env, local) -> np.ndarray:
+        """World position of a point in the (fixed) cabinet frame."""
+        p, R, _ = _frame(env, env.housing_body_id)
+        return p + R @ np.asarray(local, dtype=float)
+
+    def _d(self, env, local) -> np.ndarray:
+        """World position of a point in the (sliding) drawer frame."""
+        p, R, _ = _frame(env, env.drawer_body_id)
+        return p + R @ np.asarray(local, dtype=float)
+
+    def _mug(self, env) -> np.ndarray:
+        return env.sim.data.body_xpos[env.mug_body_id] + self.style.grasp_offset
+
+    def _mug_bottom(self, env) -> np.ndarray:
+        R = env.sim.data.body_xmat[env.mug_body_id].reshape(3, 3)
+        return env.sim.data.body_xpos[env.mug_body_id] - self.g.mug_half_height * R[:, 2]
+
+    def _mug_yaw(self, env) -> float:
+        R = env.sim.data.body_xmat[env.mug_body_id].reshape(3, 3)
+        # Fingers close perpendicular to the handle (the mug's local x).
+        return nearest_equivalent(yaw_of(R) + np.pi / 2, self._eef_yaw(env), np.pi)
+
+    def _carry_mug(self, env, bottom_z: float) -> Target:
+        """Gripper target putting the mug's bottom centre over the tray centre at height bottom_z."""
+        g = self.g
+        goal = self._d(env, (g.drawer_center_x + self.place_offset[0], self.place_offset[1], bottom_z))
+        return self._carry(env, self._mug_bottom(env), 0.0, goal, 0.0, None, CLOSED)
+
+    def _up(self, env, grip: float) -> Target:
+        pos, R = eef_pose(env)
+        return Target(np.r_[pos[:2], self._c(env, (0, 0, self.high_z))[2]], yaw_of(R), grip)
+
+    def _phases(self, env) -> list[Phase]:
+        s, g, py = self.style, self.g, self.pull_yaw
+        hook = lambda e: Target(self._d(e, (self.gap_x, 0, self.hook_z)), py, CLOSED)  # noqa: E731
+        over_pull = lambda e: Target(self._d(e, (self.gap_x, 0, self.high_z)), py, CLOSED)  # noqa: E731
+        mug_yaw = {}
+
+        def mug_target(e, dz, grip):
+            if "yaw" not in mug_yaw:  # decided once, when the approach starts
+                mug_yaw["yaw"] = self._mug_yaw(e)
+            return Target(self._mug(e) + [0, 0, dz], mug_yaw["yaw"], grip)
+
+        grasp_dz = 0.012
+        return [
+            Phase("over_pull", over_pull, pos_tol=0.02),
+            Phase("hook", hook, pos_tol=0.006),
+            Phase("pull", lambda e: Target(self._c(e, (self.open_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.018,
+                  max_steps=100),
+            Phase("unhook", lambda e: self._up(e, CLOSED), pos_tol=0.02, yaw_tol=np.pi),
+            Phase("approach_mug", lambda e: mug_target(e, s.hover, OPEN), pos_tol=0.02),
+            Phase("descend_mug", lambda e: mug_target(e, grasp_dz, OPEN), pos_tol=0.005),
+            Phase("grasp", lambda e: mug_target(e, grasp_dz, CLOSED), pos_tol=1.0, min_steps=10),
+            Phase("lift", lambda e: Target(np.r_[self._mug(e)[:2], self._c(e, (0, 0, self.carry_z + g.mug_half_height + 0.02))[2]],
+                                           mug_yaw["yaw"], CLOSED), pos_tol=0.02),
+            Phase("move", lambda e: self._carry_mug(e, self.carry_z), pos_tol=0.008, yaw_tol=np.pi, max_steps=100),
+            Phase("lower", lambda e: self._carry_mug(e, self.place_z), pos_tol=0.005, yaw_tol=np.pi, max_steps=30),
+            Phase("release", lambda e: self._hold(e, OPEN), pos_tol=1.0, yaw_tol=np.pi, min_steps=15),
+            Phase("rise", lambda e: self._up(e, OPEN), pos_tol=0.02, yaw_tol=np.pi),
+            Phase("over_pull_again", over_pull, pos_tol=0.015),
+            Phase("hook_again", hook, pos_tol=0.006),
+            Phase("push", lambda e: Target(self._c(e, (self.close_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.01,
+                  max_steps=100),
+            Phase("retreat", lambda e: self._up(e, CLOSED), pos_tol=0.02, yaw_tol=np.pi),
+        ]

@@ -1,0 +1,1 @@
+"""TensorDict modules: encoders, normalizers, the visuomotor policy, NVS, checkpoints."""

@@ -1,0 +1,548 @@
+"""Pose-conditioned novel-view synthesis in ZeroNVS's structure, built from diffusers parts.
+
+Î_IH = G(I_AV, T_AV->IH): a denoising UNet (``UNet2DConditionModel``) sees the noisy target latent
+concatenated with the condition image's latent (``c_concat``), and cross-attends to ONE token made
+by ``cc_projection`` from [CLIP image embedding, 19-d ZeroNVS pose encoding] (``c_crossattn``).
+The latent is an ``AutoencoderKL`` latent (ZeroNVS) or, in the pixel-space variant, the image
+itself in [-1, 1]. Classifier-free guidance uses ZeroNVS's unconditional branch (token and
+c_concat zeroed). One class, sized by ``NVSConfig``; ``NVSConfig.preset("zeronvs")`` is the paper.
+
+Tensor conventions at the boundary (``NVSModel.training_loss`` / ``sample`` / ``NVSModule``):
+images uint8 [B, 3, H, W] at camera resolution (resized to the model's resolution inside),
+T_av_ih float [B, 4, 4] camera-to-camera pose in OpenCV axes (synih.keys.T_AV_IH), fovy [B] or
+[B, 1] radians (the agent-view camera's, which ZeroNVS assumes both views share).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from diffusers import AutoencoderKL, DDIMScheduler, DPMSolverMultistepScheduler, UNet2DConditionModel
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from synih import keys
+from synih.geometry import zeronvs_pose_encoding
+from synih.modules.image_encoder import CLIPImageEncoder
+
+POSE_DIM = 19  # ZeroNVS "7dof_quantile_scale": 16 pose entries + fov, sin fov, cos fov
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+SAMPLERS = {"ddim": DDIMScheduler, "dpm": DPMSolverMultistepScheduler}
+# OpenCV <-> OpenGL camera axes (x right; y down/up; z forward/backward).
+_CV_GL = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
+
+
+@dataclass
+class NVSConfig:
+    """Every size and training choice of ``NVSModel``; plain values so it round-trips through JSON.
+
+    ``unet_attention[i]`` says whether UNet level i has (self + cross) attention blocks; the
+    mid block always has one. ``latent="pixel"`` drops the VAE (3 latent channels, the image).
+    ``drop_target``: what the 5% "no embedding" training dropout zeroes: ``"image_embedding"``
+    (ZeroNVS: the CLIP embedding before cc_projection, the pose stays) or ``"token"`` (the
+    projected token, i.e. exactly the unconditional branch guidance uses).
+    """
+
+    name: str = "small"
+    image_size: int = 64
+    latent: Literal["vae", "pixel"] = "vae"
+    # UNet (diffusers UNet2DConditionModel)
+    unet_channels: tuple[int, ...] = (32, 64, 128)
+    unet_attention: tuple[bool, ...] = (False, False, True)
+    unet_layers_per_block: int = 1
+    unet_heads: int = 4
+    norm_num_groups: int = 32
+    # VAE (AutoencoderKL); ignored for latent="pixel"
+    vae_channels: tuple[int, ...] = (32, 64)
+    vae_layers_per_block: int = 1
+    latent_channels: int = 4
+    vae_scaling_factor: float = 0.18215
+    # image encoder (CLIP vision tower); embed_dim = token width = UNet cross_attention_dim
+    clip_image_size: int = 32
+    clip_patch_size: int = 8
+    clip_width: int = 64
+    clip_layers: int = 2
+    clip_heads: int = 4
+    clip_mlp_dim: int = 128
+    embed_dim: int = 64
+    train_image_encoder: bool = True  # ZeroNVS keeps CLIP frozen
+    # pose
+    pose_scale: float = 0.7  # ZeroNVS's precomputed_scale at inference
+    # diffusion objective and schedule
+    num_train_timesteps: int = 1000
+    beta_start: float = 0.00085
+    beta_end: float = 0.012
+    beta_schedule: str = "scaled_linear"
+    prediction_type: str = "v_prediction"
+    snr_gamma: float | None = None  # min-SNR-gamma loss weighting (None: plain MSE on the target)
+    zero_terminal_snr: bool = True  # rescale betas so t = T-1 is pure noise (needs v/sample prediction)
+    timestep_spacing: str = "trailing"
+    cond_drop_prob: float = 0.05  # ZeroNVS: 5% embedding only, 5% c_concat only, 5% both
+    drop_target: Literal["image_embedding", "token"] = "token"
+    # sampling defaults
+    num_inference_steps: int = 20
+    guidance_scale: float = 1.0
+    eta: float = 0.0
+
+    def __post_init__(self):
+        self.unet_channels = tuple(int(c) for c in self.unet_channels)
+        self.unet_attention = tuple(bool(a) for a in self.unet_attention)
+        self.vae_channels = tuple(int(c) for c in self.vae_channels)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+
+        def bad(msg):
+            raise ValueError(f"NVSConfig {self.name!r}: {msg}")
+
+        if self.latent not in ("vae", "pixel"):
+            bad(f"latent={self.latent!r}, expected 'vae' or 'pixel'")
+        if len(self.unet_attention) != len(self.unet_channels):
+            bad(f"unet_attention has {len(self.unet_attention)} entries, unet_channels {len(self.unet_channels)}")
+        if any(c % self.norm_num_groups or c % self.unet_heads for c in self.unet_channels):
+            bad(f"unet_channels {self.unet_channels} must be multiples of norm_num_groups and unet_heads")
+        if self.prediction_type not in PREDICTION_TYPES:
+            bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
+        if self.zero_terminal_snr and self.prediction_type == "epsilon":
+            bad("zero_terminal_snr needs prediction_type 'v_prediction' or 'sample' (epsilon is undefined at SNR 0)")
+        if self.drop_target not in ("image_embedding", "token"):
+            bad(f"drop_target={self.drop_target!r}, expected 'image_embedding' or 'token'")
+        if not 0.0 <= 3 * self.cond_drop_prob <= 1.0:
+            bad(f"cond_drop_prob={self.cond_drop_prob} must be in [0, 1/3]")
+        factor = self.latent_factor * 2 ** (len(self.unet_channels) - 1)
+        if self.image_size % factor:
+            bad(f"image_size {self.image_size} must be a multiple of {factor} (VAE x UNet downsampling)")
+
+    @property
+    def latent_factor(self) -> int:
+        """Image pixels per latent pixel (1 in pixel space)."""
+        return 1 if self.latent == "pixel" else 2 ** (len(self.vae_channels) - 1)
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        c = 3 if self.latent == "pixel" else self.latent_channels
+        s = self.image_size // self.latent_factor
+        return (c, s, s)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NVSConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"NVSConfig: unknown fields {unknown}")
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "NVSConfig":
+        """A named configuration (``PRESETS``) with field overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"NVSConfig.preset: unknown preset {name!r}, expected one of {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], "name": name, **overrides})
+
+
+PRESETS: dict[str, dict] = {
+    # The paper: zeronvs_config.yaml (LatentDiffusion, 256 px, latent 32x32x4, CLIP ViT-L/14).
+    "zeronvs": dict(
+        image_size=256, latent="vae",
+        unet_channels=(320, 640, 1280, 1280), unet_attention=(True, True, True, False),
+        unet_layers_per_block=2, unet_heads=8,
+        vae_channels=(128, 256, 512, 512), vae_layers_per_block=2, latent_channels=4,
+        clip_image_size=224, clip_patch_size=14, clip_width=1024, clip_layers=24, clip_heads=16,
+        clip_mlp_dim=4096, embed_dim=768, train_image_encoder=False,
+        prediction_type="epsilon", snr_gamma=None, zero_terminal_snr=False, timestep_spacing="leading",
+        drop_target="image_embedding", num_inference_steps=50, guidance_scale=3.0, eta=1.0,
+    ),
+    # Latent variant at CPU size (its VAE must be trained or loaded before the denoiser learns
+    # anything useful; used for structure tests and as the LoRA-on-small-base path).
+    "small": dict(image_size=64, latent="vae"),
+    # Pixel-space variant at CPU size: the one that trains from scratch on this machine.
+    "small_pixel": dict(image_size=64, latent="pixel"),
+}
+
+
+@dataclass
+class Condition:
+    """Conditioning of one batch: the cross-attention token [B, 1, D] and c_concat [B, C, h, w]."""
+
+    token: torch.Tensor
+    concat: torch.Tensor
+
+    def unconditional(self) -> "Condition":
+        """ZeroNVS's unconditional branch: token and c_concat zeroed."""
+        return Condition(torch.zeros_like(self.token), torch.zeros_like(self.concat))
+
+
+def _check_images(x: torch.Tensor, name: str) -> None:
+    if not isinstance(x, torch.Tensor) or x.dtype != torch.uint8:
+        raise TypeError(f"{name}: expected a uint8 tensor [B, 3, H, W], got {getattr(x, 'dtype', type(x))}")
+    if x.dim() != 4 or x.shape[1] != 3 or min(x.shape[-2:]) < 8:
+        raise ValueError(f"{name}: expected uint8 [B, 3, H, W] with H, W >= 8, got shape {tuple(x.shape)}")
+
+
+def _check_pose(T: torch.Tensor, fovy: torch.Tensor, batch: int) -> torch.Tensor:
+    """Validate T_av_ih [B, 4, 4] and fovy [B] / [B, 1]; return fovy as [B]."""
+    if not isinstance(T, torch.Tensor) or not T.is_floating_point() or tuple(T.shape) != (batch, 4, 4):
+        raise ValueError(f"T_av_ih: expected float [{batch}, 4, 4], got {getattr(T, 'dtype', type(T))} "
+                         f"{tuple(getattr(T, 'shape', ()))}")
+    fovy = torch.as_tensor(fovy, device=T.device)
+    if fovy.dim() == 2 and fovy.shape[-1] == 1:
+        fovy = fovy[:, 0]
+    if not fovy.is_floating_point() or tuple(fovy.shape) != (batch,):
+        raise ValueError(f"fovy: expected float [{batch}] or [{batch}, 1] radians, got {fovy.dtype} {tuple(fovy.shape)}")
+    return fovy
+
+
+def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    if tuple(x.shape[-2:]) == tuple(hw):
+        return x
+    return F.interpolate(x, size=tuple(hw), mode="bilinear", align_corners=False, antialias=True)
+
+
+def _randn(shape, generator, like: torch.Tensor) -> torch.Tensor:
+    return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+
+
+class NVSModel(nn.Module):
+    """ZeroNVS-structured conditional diffusion model; see the module docstring for I/O conventions."""
+
+    def __init__(self, config: NVSConfig):
+        super().__init__()
+        config.validate()
+        self.config = config
+        c_lat = config.latent_shape[0]
+        down = tuple("CrossAttnDownBlock2D" if a else "DownBlock2D" for a in config.unet_attention)
+        up = tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(config.unet_attention))
+        self.unet = UNet2DConditionModel(
+            sample_size=config.latent_shape[1],
+            in_channels=2 * c_lat,  # noisy latent + c_concat
+            out_channels=c_lat,
+            down_block_types=down,
+            up_block_types=up,
+            block_out_channels=config.unet_channels,
+            layers_per_block=config.unet_layers_per_block,
+            cross_attention_dim=config.embed_dim,
+            attention_head_dim=config.unet_heads,  # diffusers' legacy name: the number of heads
+            norm_num_groups=config.norm_num_groups,
+        )
+        if config.latent == "vae":
+            n = len(config.vae_channels)
+            self.vae = AutoencoderKL(
+                in_channels=3, out_channels=3,
+                down_block_types=("DownEncoderBlock2D",) * n, up_block_types=("UpDecoderBlock2D",) * n,
+                block_out_channels=config.vae_channels, layers_per_block=config.vae_layers_per_block,
+                latent_channels=config.latent_channels, norm_num_groups=config.norm_num_groups,
+                sample_size=config.image_size, scaling_factor=config.vae_scaling_factor,
+            )
+        else:
+            self.vae = None
+        self.image_encoder = CLIPImageEncoder(
+            image_size=config.clip_image_size, patch_size=config.clip_patch_size, width=config.clip_width,
+            layers=config.clip_layers, heads=config.clip_heads, mlp_dim=config.clip_mlp_dim,
+            embed_dim=config.embed_dim,
+        )
+        self.image_encoder.requires_grad_(config.train_image_encoder)
+        self.cc_projection = nn.Linear(config.embed_dim + POSE_DIM, config.embed_dim)
+        with torch.no_grad():  # ZeroNVS init: identity on the image-embedding columns, zero bias
+            self.cc_projection.weight.zero_()
+            self.cc_projection.weight[:, : config.embed_dim].copy_(torch.eye(config.embed_dim))
+            self.cc_projection.bias.zero_()
+        self.scheduler = DDIMScheduler(
+            num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
+            beta_end=config.beta_end, beta_schedule=config.beta_schedule, clip_sample=False,
+            set_alpha_to_one=False, steps_offset=1 if config.timestep_spacing == "leading" else 0,
+            prediction_type=config.prediction_type, rescale_betas_zero_snr=config.zero_terminal_snr,
+            timestep_spacing=config.timestep_spacing,
+        )
+
+    # ----------------------------------------------------------------------------------- pieces
+    def _to_model_images(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        """uint8 [B, 3, H, W] -> float [B, 3, S, S] in [-1, 1] at the model resolution."""
+        _check_images(x, name)
+        dtype = next(self.cc_projection.parameters()).dtype
+        s = self.config.image_size
+        return _resize(x.to(dtype) / 255.0, (s, s)) * 2.0 - 1.0
+
+    def encode_latent(self, x: torch.Tensor, mode: Literal["mode", "sample"] = "mode", generator=None) -> torch.Tensor:
+        """[-1, 1] images [B, 3, S, S] -> latent [B, C, h, w]. ``mode`` is unscaled (c_concat);
+        ``sample`` is scaled by the VAE scaling factor (the diffusion target), as in ZeroNVS."""
+        if self.vae is None:
+            return x
+        dist = self.vae.encode(x).latent_dist
+        if mode == "mode":
+            return dist.mode()
+        return dist.sample(generator) * self.config.vae_scaling_factor
+
+    def decode_latent(self, z: torch.Tensor) -> torch.Tensor:
+        """Scaled latent [B, C, h, w] -> images [B, 3, S, S] in [-1, 1] (clamped)."""
+        x = z if self.vae is None else self.vae.decode(z / self.config.vae_scaling_factor).sample
+        return x.clamp(-1.0, 1.0)
+
+    def pose_encoding(self, T_av_ih: torch.Tensor, fovy: torch.Tensor) -> torch.Tensor:
+        """OpenCV relative pose [B, 4, 4] + fovy [B] -> ZeroNVS 19-d encoding [B, 19]."""
+        cv_gl = _CV_GL.to(T_av_ih)
+        rel_gl = cv_gl @ T_av_ih @ cv_gl  # the same relative pose expressed in OpenGL camera axes
+        return zeronvs_pose_encoding(rel_gl, fovy.to(T_av_ih.dtype), self.config.pose_scale)
+
+    def encode_condition(
+        self,
+        av_image: torch.Tensor,
+        T_av_ih: torch.Tensor,
+        fovy: torch.Tensor,
+        drop_embedding: torch.Tensor | None = None,
+        drop_concat: torch.Tensor | None = None,
+    ) -> Condition:
+        """Token [B, 1, D] and c_concat [B, C, h, w]; ``drop_*`` [B] bool zero them per sample."""
+        x = self._to_model_images(av_image, "av_image")
+        fovy = _check_pose(T_av_ih, fovy, x.shape[0])
+        emb = self.image_encoder(x)
+        pose = self.pose_encoding(T_av_ih, fovy).to(emb.dtype)
+        if drop_embedding is not None and self.config.drop_target == "image_embedding":
+            emb = torch.where(drop_embedding[:, None], torch.zeros_like(emb), emb)
+        token = self.cc_projection(torch.cat([emb, pose], dim=-1))[:, None, :]
+        if drop_embedding is not None and self.config.drop_target == "token":
+            token = torch.where(drop_embedding[:, None, None], torch.zeros_like(token), token)
+        concat = self.encode_latent(x, "mode")
+        if drop_concat is not None:
+            concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
+        return Condition(token, concat)
+
+    def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
+        """One UNet call on cat(x_t, c_concat): the raw prediction (eps / v / x0 per config)."""
+        expected = (cond.concat.shape[0], *self.config.latent_shape)
+        if tuple(x_t.shape) != expected or tuple(cond.concat.shape) != expected:
+            raise ValueError(f"denoise: x_t {tuple(x_t.shape)} and c_concat {tuple(cond.concat.shape)} must both be "
+                             f"{expected} (model image_size {self.config.image_size})")
+        t = torch.as_tensor(t, device=x_t.device).expand(x_t.shape[0])
+        return self.unet(torch.cat([x_t, cond.concat], dim=1), t, encoder_hidden_states=cond.token).sample
+
+    def predict(self, x_t, t, cond: Condition, guidance_scale: float = 1.0, skip_uncond_at_one: bool = True):
+        """Classifier-free guided prediction: uncond + s * (cond - uncond), both in one UNet batch."""
+        if guidance_scale == 1.0 and skip_uncond_at_one:
+            return self.denoise(x_t, t, cond)
+        uncond = cond.unconditional()
+        both = Condition(torch.cat([cond.token, uncond.token]), torch.cat([cond.concat, uncond.concat]))
+        t = torch.as_tensor(t, device=x_t.device)
+        t2 = torch.cat([t, t]) if t.dim() else t
+        out_c, out_u = self.denoise(torch.cat([x_t, x_t]), t2, both).chunk(2)
+        return out_u + guidance_scale * (out_c - out_u)
+
+    def snr(self, t: torch.Tensor) -> torch.Tensor:
+        """Signal-to-noise ratio alpha_bar / (1 - alpha_bar) at integer timesteps t [B]."""
+        ac = self.scheduler.alphas_cumprod.to(t.device)[t]
+        return ac / (1.0 - ac)
+
+    # ---------------------------------------------------------------------------------- training
+    def training_loss(
+        self,
+        av_image: torch.Tensor,
+        ih_image: torch.Tensor,
+        T_av_ih: torch.Tensor,
+        fovy: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Denoising loss on (AV, IH, T_AV->IH) triplets, with ZeroNVS's condition dropout.
+
+        Uniform timesteps; MSE against eps / v / x0 per ``prediction_type``, optionally min-SNR
+        weighted (Hang et al. 2023) so the high-noise steps that decide sampling get learned.
+        ``generator`` makes noise, timesteps and dropout reproducible.
+        """
+        cfg = self.config
+        b = av_image.shape[0]
+        _check_images(ih_image, "ih_image")
+        if ih_image.shape[0] != b:
+            raise ValueError(f"ih_image: batch {ih_image.shape[0]} != av_image batch {b}")
+        dev = av_image.device
+        r = torch.rand(b, generator=generator, device=dev)
+        p = cfg.cond_drop_prob  # [0,p): embedding only; [p,2p): both; [2p,3p): c_concat only
+        cond = self.encode_condition(av_image, T_av_ih, fovy, drop_embedding=r < 2 * p,
+                                     drop_concat=(r >= p) & (r < 3 * p))
+        x0 = self.encode_latent(self._to_model_images(ih_image, "ih_image"), "sample", generator).detach()
+        noise = _randn(x0.shape, generator, x0)
+        t = torch.randint(0, cfg.num_train_timesteps, (b,), generator=generator, device=dev)
+        x_t = self.scheduler.add_noise(x0, noise, t)
+        if cfg.prediction_type == "epsilon":
+            target = noise
+        elif cfg.prediction_type == "v_prediction":
+            target = self.scheduler.get_velocity(x0, noise, t)
+        else:
+            target = x0
+        out = self.denoise(x_t, t, cond)
+        per_sample = F.mse_loss(out.float(), target.float(), reduction="none").mean(dim=(1, 2, 3))
+        if cfg.snr_gamma is None:
+            return per_sample.mean()
+        snr = self.snr(t).float()
+        clipped = torch.clamp(snr, max=cfg.snr_gamma)
+        if cfg.prediction_type == "epsilon":
+            weight = clipped / snr
+        elif cfg.prediction_type == "v_prediction":
+            weight = clipped / (snr + 1.0)
+        else:
+            weight = clipped
+        return (weight * per_sample).mean()
+
+    # ---------------------------------------------------------------------------------- sampling
+    @torch.no_grad()
+    def sample(
+        self,
+        av_image: torch.Tensor,
+        T_av_ih: torch.Tensor,
+        fovy: torch.Tensor,
+        num_steps: int | None = None,
+        guidance_scale: float | None = None,
+        generator: torch.Generator | None = None,
+        sampler: str = "ddim",
+        eta: float | None = None,
+        out_hw: tuple[int, int] | None = None,
+    ) -> torch.Tensor:
+        """Synthesize the in-hand view: uint8 [B, 3, H_out, W_out] (default: the input's H, W).
+
+        ``sampler``: "ddim" (ZeroNVS; ``eta`` applies) or "dpm" (DPM-Solver++, fewer steps).
+        Defaults for steps / guidance / eta come from the config.
+        """
+        cfg = self.config
+        if sampler not in SAMPLERS:
+            raise ValueError(f"sample: sampler={sampler!r}, expected one of {sorted(SAMPLERS)}")
+        num_steps = cfg.num_inference_steps if num_steps is None else int(num_steps)
+        guidance_scale = cfg.guidance_scale if guidance_scale is None else float(guidance_scale)
+        eta = cfg.eta if eta is None else float(eta)
+        if num_steps < 1:
+            raise ValueError(f"sample: num_steps={num_steps} must be >= 1")
+        out_hw = tuple(av_image.shape[-2:]) if out_hw is None else tuple(out_hw)
+        cond = self.encode_condition(av_image, T_av_ih, fovy)
+        scheduler = SAMPLERS[sampler].from_config(self.scheduler.config)
+        scheduler.set_timesteps(num_steps, device=cond.concat.device)
+        x = _randn(cond.concat.shape, generator, cond.concat) * scheduler.init_noise_sigma
+        step_kwargs = {"eta": eta} if sampler == "ddim" else {}
+        for t in scheduler.timesteps:
+            out = self.predict(scheduler.scale_model_input(x, t), t, cond, guidance_scale)
+            x = scheduler.step(out, t, x, generator=generator, **step_kwargs).prev_sample
+        img = _resize(self.decode_latent(x).float(), out_hw)
+        return ((img + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
+
+
+class NVSModule(TensorDictModuleBase):
+    """TensorDictModule: AV image + T_AV->IH + AV fovy -> synthesized in-hand image.
+
+    Reads keys.AV_IMAGE (uint8 [..., 3, H, W]), keys.T_AV_IH ([..., 4, 4], OpenCV) and
+    keys.fovy_key(keys.AGENTVIEW) ([..., 1] radians); writes keys.IH_IMAGE (uint8
+    [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims (flattened
+    into one model batch). Runs under no_grad on the model's device; outputs go back to the
+    input's device. ``seed`` fixes the sampling noise stream.
+    """
+
+    def __init__(
+        self,
+        model: NVSModel,
+        *,
+        num_steps: int | None = None,
+        guidance_scale: float | None = None,
+        sampler: str = "ddim",
+        eta: float | None = None,
+        out_hw: tuple[int, int] | None = None,
+        seed: int | None = 0,
+        amp_dtype: torch.dtype | None = None,
+        in_keys=(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)),
+        out_key=keys.IH_IMAGE,
+    ):
+        super().__init__()
+        if sampler not in SAMPLERS:
+            raise ValueError(f"NVSModule: sampler={sampler!r}, expected one of {sorted(SAMPLERS)}")
+        if out_hw is not None and (len(out_hw) != 2 or min(out_hw) < 1):
+            raise ValueError(f"NVSModule: out_hw={out_hw}, expected (H, W) positive")
+        self.model = model.eval()
+        self.in_keys = list(in_keys)
+        self.out_keys = [out_key]
+        self.sample_kwargs = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta)
+        self.out_hw = None if out_hw is None else tuple(int(v) for v in out_hw)
+        self.seed = seed
+        self.amp_dtype = amp_dtype
+        self._generator = None
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def _gen(self) -> torch.Generator | None:
+        if self.seed is None:
+            return None
+        if self._generator is None or self._generator.device != self.device:
+            self._generator = torch.Generator(self.device).manual_seed(self.seed)
+        return self._generator
+
+    def reset_seed(self, seed: int | None) -> None:
+        """Restart the sampling noise stream."""
+        self.seed, self._generator = seed, None
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k_img, k_pose, k_fov = self.in_keys
+        img, pose, fov = tensordict.get(k_img), tensordict.get(k_pose), tensordict.get(k_fov)
+        if img is None or pose is None or fov is None:
+            missing = [k for k, v in zip(self.in_keys, (img, pose, fov)) if v is None]
+            raise KeyError(f"NVSModule: input tensordict lacks {missing}")
+        lead = img.shape[:-3]
+        if img.dim() < 4 or tuple(pose.shape[:-2]) != tuple(lead):
+            raise ValueError(f"NVSModule: {k_img} {tuple(img.shape)} and {k_pose} {tuple(pose.shape)} must share "
+                             "leading dims ([..., 3, H, W] and [..., 4, 4])")
+        n = math.prod(lead)
+        dev = self.device
+        out_dev = img.device
+        if tuple(fov.shape[: len(lead)]) != tuple(lead) or fov.numel() != n:
+            raise ValueError(f"NVSModule: {k_fov} {tuple(fov.shape)} must be [..., 1] with leading dims {tuple(lead)}")
+        fov = fov.reshape(n)
+        ctx = torch.autocast(dev.type, dtype=self.amp_dtype) if self.amp_dtype is not None else contextlib.nullcontext()
+        with ctx:
+            out = self.model.sample(
+                img.reshape(n, *img.shape[-3:]).to(dev), pose.reshape(n, 4, 4).to(dev), fov.to(dev),
+                generator=self._gen(), out_hw=self.out_hw, **self.sample_kwargs,
+            )
+        tensordict.set(self.out_keys[0], out.reshape(*lead, *out.shape[-3:]).to(out_dev))
+        return tensordict
+
+
+# ------------------------------------------------------------------------ saving our own models
+def save_nvs(directory, model: NVSModel, extra_state: dict | None = None):
+    """Write an NVSModel as safetensors + JSON config (synih.modules.checkpoint)."""
+    from synih.modules.checkpoint import save_checkpoint
+
+    return save_checkpoint(directory, model, {"nvs": model.config.to_dict()}, extra_state)
+
+
+def load_nvs(directory) -> NVSModel:
+    """Rebuild an NVSModel saved by ``save_nvs`` (eval mode, CPU)."""
+    from synih.modules.checkpoint import load_checkpoint
+
+    state, config = load_checkpoint(directory)
+    if "nvs" not in config:
+        raise ValueError(f"load_nvs {directory}: config.json has no 'nvs' entry (not an NVS checkpoint)")
+    model = NVSModel(NVSConfig.from_dict(config["nvs"]))
+    model.load_state_dict(state)
+    return model.eval()
+
+
+def load_zeronvs(ckpt_path, config: NVSConfig | None = None, *, use_ema: bool = True, strict: bool = True,
+                 **module_kwargs) -> NVSModule:
+    """The NVS TensorDictModule at paper size filled from the original ZeroNVS Lightning checkpoint.
+
+    ``torch.load(weights_only=False)`` is needed for that pickle (it holds non-tensor objects):
+    only pass a file you trust and named yourself. No network access. EMA UNet weights preferred.
+    Missing / unexpected / mis-shaped tensors raise a one-line ValueError (``strict=False`` only
+    logs them). ``module_kwargs`` go to ``NVSModule`` (steps, guidance, seed, ...).
+    """
+    from synih.modules.zeronvs_loader import load_zeronvs_into, read_zeronvs_state_dict
+
+    state = read_zeronvs_state_dict(ckpt_path)
+    model = NVSModel(config or NVSConfig.preset("zeronvs"))
+    load_zeronvs_into(model, state, use_ema=use_ema, strict=strict, source=str(ckpt_path))
+    return NVSModule(model.eval(), **module_kwargs)

@@ -1,0 +1,1 @@
+"""Training loops (policy; NVS training lives beside it)."""

@@ -1,0 +1,338 @@
+"""NVS model: shapes (small, and paper size on the meta device), ZeroNVS checkpoint conversion on a
+tiny file in the exact Lightning layout, LoRA attachment, training signal, guidance, input checks,
+the TensorDictModule and our own save/load."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from peft.tuners.tuners_utils import BaseTunerLayer
+from tensordict import TensorDict
+from torch import nn
+
+from synih import keys
+from synih.modules.lora import TARGET_MODULES, attach_lora, load_lora, prepare_lora_finetune, save_lora
+from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, load_nvs, load_zeronvs, save_nvs
+from synih.modules.zeronvs_loader import ema_name, load_zeronvs_into, read_zeronvs_state_dict
+from zeronvs_fixture import tiny_config, tiny_zeronvs_state_dict, write_tiny_zeronvs_checkpoint
+
+torch.set_num_threads(1)
+
+
+def _batch(b=2, hw=(40, 48), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    av = torch.randint(0, 256, (b, 3, *hw), generator=g, dtype=torch.uint8)
+    ih = torch.randint(0, 256, (b, 3, *hw), generator=g, dtype=torch.uint8)
+    T = torch.eye(4).repeat(b, 1, 1)
+    T[:, :3, 3] = torch.randn(b, 3, generator=g) * 0.3
+    fovy = torch.full((b, 1), math.radians(45.0))
+    return av, ih, T, fovy
+
+
+def _tiny(**overrides) -> NVSModel:
+    torch.manual_seed(0)
+    return NVSModel(NVSConfig(**{**tiny_config().to_dict(), **overrides}))
+
+
+# --------------------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize("latent", ["vae", "pixel"])
+def test_small_forward_shapes(latent):
+    model = _tiny(latent=latent).eval()
+    av, _, T, fovy = _batch()
+    cond = model.encode_condition(av, T, fovy)
+    c, s = (4, 16) if latent == "vae" else (3, 32)
+    assert cond.token.shape == (2, 1, 32) and cond.concat.shape == (2, c, s, s)
+    out = model.denoise(torch.randn(2, c, s, s), torch.tensor([10, 900]), cond)
+    assert out.shape == (2, c, s, s)
+    img = model.sample(av, T, fovy, num_steps=2, guidance_scale=2.0, generator=torch.Generator().manual_seed(0))
+    assert img.dtype == torch.uint8 and img.shape == av.shape
+    assert model.sample(av, T, fovy, num_steps=2, sampler="dpm", out_hw=(24, 20)).shape == (2, 3, 24, 20)
+
+
+def test_paper_size_forward_on_meta_device():
+    """zeronvs preset: the tensor counts of the released checkpoint and the 256 px / 32x32x4 shapes."""
+    with torch.device("meta"):
+        model = NVSModel(NVSConfig.preset("zeronvs"))
+        count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+        # Element counts listed in shared/reference/zeronvs_state_dict.json for the released file.
+        assert count(model.unet) == 859_532_484
+        assert count(model.vae) == 83_653_863
+        assert count(model.image_encoder) == 303_966_208
+        assert count(model.cc_projection) == 605_184
+        av = torch.empty(2, 3, 180, 320, dtype=torch.uint8)
+        cond = model.encode_condition(av, torch.empty(2, 4, 4), torch.empty(2))
+        assert cond.token.shape == (2, 1, 768) and cond.concat.shape == (2, 4, 32, 32)
+        out = model.predict(torch.empty(2, 4, 32, 32), torch.tensor(500), cond, guidance_scale=3.0)
+        assert out.shape == (2, 4, 32, 32)
+        assert model.decode_latent(out).shape == (2, 3, 256, 256)
+
+
+# ------------------------------------------------------------------------------ ZeroNVS loader
+def _openai_clip_visual(sd: dict, x: torch.Tensor, heads: int) -> torch.Tensor:
+    """OpenAI CLIP VisionTransformer.forward straight from the raw checkpoint tensors."""
+    p = "cond_stage_model.model.visual."
+    w = sd[p + "conv1.weight"]
+    width = w.shape[0]
+    x = F.conv2d(x, w, stride=w.shape[-1]).flatten(2).transpose(1, 2)
+    x = torch.cat([sd[p + "class_embedding"].expand(x.shape[0], 1, -1), x], 1) + sd[p + "positional_embedding"]
+    ln = lambda h, n: F.layer_norm(h, (width,), sd[p + n + ".weight"], sd[p + n + ".bias"])  # noqa: E731
+    x = ln(x, "ln_pre")
+    i = 0
+    while f"{p}transformer.resblocks.{i}.ln_1.weight" in sd:
+        b = f"transformer.resblocks.{i}."
+        mha = nn.MultiheadAttention(width, heads, batch_first=True)
+        mha.load_state_dict({k: sd[p + b + "attn." + k] for k in
+                             ("in_proj_weight", "in_proj_bias", "out_proj.weight", "out_proj.bias")})
+        h = ln(x, b + "ln_1")
+        x = x + mha(h, h, h, need_weights=False)[0]
+        h = F.linear(ln(x, b + "ln_2"), sd[p + b + "mlp.c_fc.weight"], sd[p + b + "mlp.c_fc.bias"])
+        x = x + F.linear(h * torch.sigmoid(1.702 * h), sd[p + b + "mlp.c_proj.weight"], sd[p + b + "mlp.c_proj.bias"])
+        i += 1
+    return ln(x[:, 0], "ln_post") @ sd[p + "proj"]
+
+
+def test_loader_fills_every_part_and_matches_raw_tensors(tmp_path):
+    path = tmp_path / "zeronvs.ckpt"
+    sd = write_tiny_zeronvs_checkpoint(path)
+    module = load_zeronvs(path, tiny_config())
+    model = module.model
+    assert isinstance(module, NVSModule) and not model.training
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        # UNet conv_in: the EMA copy (dot-free names), not the raw UNet weights.
+        x = torch.randn(2, 8, 16, 16, generator=g)
+        key = "model.diffusion_model.input_blocks.0.0."
+        ref = F.conv2d(x, sd[ema_name(key + "weight")], sd[ema_name(key + "bias")], padding=1)
+        torch.testing.assert_close(model.unet.conv_in(x), ref)
+        assert not torch.allclose(ref, F.conv2d(x, sd[key + "weight"], sd[key + "bias"], padding=1))
+        # A cross-attention key projection deep in the UNet (input_blocks.3 = level 1's attention).
+        ctx = torch.randn(2, 1, 32, generator=g)
+        raw = sd[ema_name("model.diffusion_model.input_blocks.3.1.transformer_blocks.0.attn2.to_k.weight")]
+        torch.testing.assert_close(model.unet.down_blocks[1].attentions[0].transformer_blocks[0].attn2.to_k(ctx),
+                                   F.linear(ctx, raw))
+        # VAE: encoder conv_in and the 1x1 conv -> linear mid attention q.
+        img = torch.randn(2, 3, 32, 32, generator=g)
+        e = "first_stage_model.encoder."
+        torch.testing.assert_close(model.vae.encoder.conv_in(img),
+                                   F.conv2d(img, sd[e + "conv_in.weight"], sd[e + "conv_in.bias"], padding=1))
+        # CLIP: the whole projected embedding against OpenAI's forward on the raw tensors.
+        pre = model.image_encoder.preprocess(img.clamp(-1, 1))
+        torch.testing.assert_close(model.image_encoder.clip(pixel_values=pre).image_embeds,
+                                   _openai_clip_visual(sd, pre, heads=4), atol=1e-5, rtol=1e-4)
+        # cc_projection.
+        v = torch.randn(2, 32 + 19, generator=g)
+        torch.testing.assert_close(model.cc_projection(v), F.linear(v, sd["cc_projection.weight"], sd["cc_projection.bias"]))
+    # The module runs end to end.
+    av, _, T, fovy = _batch(1, (32, 32))
+    td = TensorDict({keys.AV_IMAGE: av, keys.T_AV_IH: T, keys.fovy_key(keys.AGENTVIEW): fovy}, batch_size=[1])
+    module.sample_kwargs.update(num_steps=2)
+    assert module(td).get(keys.IH_IMAGE).shape == (1, 3, 32, 32)
+
+
+def test_loader_non_ema_and_report():
+    sd = tiny_zeronvs_state_dict()
+    model = _tiny()
+    report = load_zeronvs_into(model, sd, use_ema=False)
+    assert report.ok and not report.used_ema
+    assert "model_ema.decay" in report.ignored and "cond_stage_model.model.token_embedding.weight" in report.ignored
+    torch.testing.assert_close(model.unet.conv_in.weight, sd["model.diffusion_model.input_blocks.0.0.weight"])
+
+
+def test_loader_refuses_wrong_files(tmp_path):
+    text = tmp_path / "notes.ckpt"
+    text.write_text("hello")
+    with pytest.raises(ValueError, match="not a PyTorch checkpoint"):
+        read_zeronvs_state_dict(text)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {"encoder.weight": torch.zeros(2)}}, other)
+    with pytest.raises(ValueError, match="not the ZeroNVS layout"):
+        read_zeronvs_state_dict(other)
+    torch.save({"model": {}}, other)
+    with pytest.raises(ValueError, match="no 'state_dict'"):
+        read_zeronvs_state_dict(other)
+    with pytest.raises(FileNotFoundError):
+        read_zeronvs_state_dict(tmp_path / "absent.ckpt")
+    # Right layout, wrong contents: a missing tensor, a wrong shape, an unknown name.
+    sd = tiny_zeronvs_state_dict()
+    del sd["first_stage_model.decoder.conv_out.bias"]
+    sd["cc_projection.weight"] = torch.zeros(32, 40)
+    sd["cond_stage_model.model.visual.extra_thing"] = torch.zeros(1)
+    with pytest.raises(ValueError) as err:
+        load_zeronvs_into(_tiny(), sd, source="bad.ckpt")
+    msg = str(err.value)
+    assert "\n" not in msg and "bad.ckpt" in msg
+    assert "vae: 1 missing (e.g. decoder.conv_out.bias)" in msg
+    assert "cc_projection: 1 shape mismatch" in msg and "visual.extra_thing" in msg
+    with pytest.raises(ValueError, match="pixel-space"):
+        load_zeronvs_into(_tiny(latent="pixel"), tiny_zeronvs_state_dict())
+
+
+# ----------------------------------------------------------------------------------------- LoRA
+def _expected_lora_params(cfg: NVSConfig, r: int) -> int:
+    """Adapters on q, k, v, out of attn1 (width c) and attn2 (keys/values from the token, width D):
+    r * (in + out) per Linear. Transformers: L per attention level going down, L+1 going up, 1 mid."""
+    c_ctx, per = cfg.embed_dim, lambda c: r * (8 * c + 2 * c + 2 * (c_ctx + c) + 2 * c)  # noqa: E731
+    n = 0
+    for c, attn in zip(cfg.unet_channels, cfg.unet_attention):
+        if attn:
+            n += (2 * cfg.unet_layers_per_block + 1) * per(c)
+    return n + per(cfg.unet_channels[-1])
+
+
+def test_lora_attaches_to_the_four_projections_only():
+    model = _tiny()
+    base_targets = {n for n, m in model.unet.named_modules()
+                    if isinstance(m, nn.Linear) and n.endswith(tuple("." + t for t in TARGET_MODULES))}
+    trainable = prepare_lora_finetune(model, rank=4, alpha=8, dropout=0.1, train_cc_projection=True)
+    wrapped = {n: m for n, m in model.unet.named_modules() if isinstance(m, BaseTunerLayer)}
+    assert set(wrapped) == base_targets and len(wrapped) == 7 * 8  # 2 down + 1 mid + 4 up blocks x 8 projections
+    assert {n.split(".")[-1] if not n.endswith("to_out.0") else "to_out.0" for n in wrapped} == set(TARGET_MODULES)
+    for m in wrapped.values():
+        assert m.r["default"] == 4 and m.scaling["default"] == 2.0
+        assert m.lora_A["default"].weight.shape[0] == 4
+    n_lora = sum(p.numel() for n, p in model.named_parameters() if p.requires_grad and "lora_" in n)
+    assert n_lora == _expected_lora_params(model.config, 4)
+    assert sum(p.numel() for p in trainable) == n_lora + 32 * (32 + 19) + 32  # + cc_projection
+    assert not any(p.requires_grad for p in model.vae.parameters())
+    assert not any(p.requires_grad for p in model.image_encoder.parameters())
+
+
+def test_lora_zero_init_save_load_roundtrip(tmp_path):
+    av, _, T, fovy = _batch()
+    base = _tiny().eval()
+    x, t = torch.randn(2, 4, 16, 16), torch.tensor([3, 700])
+    with torch.no_grad():
+        cond = base.encode_condition(av, T, fovy)
+        before = base.denoise(x, t, cond)
+    state = {k: v.clone() for k, v in base.unet.state_dict().items()}
+    attach_lora(base.unet, rank=4, alpha=8, dropout=0.0)
+    with torch.no_grad():
+        torch.testing.assert_close(base.denoise(x, t, cond), before)  # B = 0 at init: same function
+        for n, p in base.unet.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.1)
+        tuned = base.denoise(x, t, cond)
+    assert not torch.allclose(tuned, before)
+    save_lora(tmp_path / "lora", base.unet)
+    fresh = _tiny().eval()
+    fresh.unet.load_state_dict(state)
+    settings = load_lora(tmp_path / "lora", fresh.unet)
+    assert settings["rank"] == 4 and settings["alpha"] == 8
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.denoise(x, t, cond), tuned)
+
+
+# ------------------------------------------------------------------------- training, guidance
+@pytest.mark.parametrize("prediction_type,gamma", [("v_prediction", None), ("epsilon", 5.0)])
+def test_adam_steps_lower_the_loss_on_a_fixed_batch(prediction_type, gamma):
+    zt = prediction_type != "epsilon"
+    model = _tiny(latent="pixel", image_size=16, unet_channels=(32, 64), unet_attention=(False, True),
+                  prediction_type=prediction_type, snr_gamma=gamma, zero_terminal_snr=zt,
+                  timestep_spacing="trailing" if zt else "leading", train_image_encoder=True).train()
+    av, ih, T, fovy = _batch(4, (24, 24))
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    losses = []
+    for _ in range(6):
+        loss = model.training_loss(av, ih, T, fovy, generator=torch.Generator().manual_seed(7))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_guidance_one_equals_conditional_and_uncond_branch_is_zeroed():
+    model = _tiny().eval()
+    av, _, T, fovy = _batch()
+    x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
+    with torch.no_grad():
+        cond = model.encode_condition(av, T, fovy)
+        c = model.denoise(x, t, cond)
+        u = model.denoise(x, t, type(cond)(torch.zeros_like(cond.token), torch.zeros_like(cond.concat)))
+        torch.testing.assert_close(model.predict(x, t, cond, 1.0, skip_uncond_at_one=False), c, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(model.predict(x, t, cond, 3.0), u + 3.0 * (c - u), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(c, u)
+
+
+def test_condition_dropout_targets():
+    av, _, T, fovy = _batch()
+    drop = torch.tensor([True, False])
+    for target in ("token", "image_embedding"):
+        model = _tiny(drop_target=target).eval()
+        with torch.no_grad():
+            full = model.encode_condition(av, T, fovy)
+            cond = model.encode_condition(av, T, fovy, drop_embedding=drop, drop_concat=~drop)
+            pose = model.pose_encoding(T, fovy[:, 0])
+            only_pose = model.cc_projection(torch.cat([torch.zeros(2, 32), pose], -1))[:, None]
+        expected0 = torch.zeros_like(full.token[0]) if target == "token" else only_pose[0]
+        torch.testing.assert_close(cond.token[0], expected0)
+        torch.testing.assert_close(cond.token[1], full.token[1])
+        assert cond.concat[1].abs().sum() == 0 and torch.equal(cond.concat[0], full.concat[0])
+
+
+def test_pose_encoding_is_opengl_relative_pose():
+    model = _tiny()
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = 0.7  # in-hand camera 0.7 m in front of the agent view (OpenCV +z = forward)
+    enc = model.pose_encoding(T, torch.tensor([0.5]))
+    assert enc.shape == (1, 19)
+    assert enc[0, 11] == pytest.approx(5 * math.tanh(-1.0 / 10))  # OpenGL z points backward; /scale 0.7
+    assert enc[0, [0, 5, 10, 15]].tolist() == [1.0, 1.0, 1.0, 1.0]
+    assert enc[0, 16:].tolist() == pytest.approx([0.5, math.sin(0.5), math.cos(0.5)])
+
+
+# ------------------------------------------------------------------------------- boundary checks
+def test_wrong_inputs_give_clear_errors():
+    model = _tiny().eval()
+    av, ih, T, fovy = _batch()
+    with pytest.raises(TypeError, match="av_image: expected a uint8"):
+        model.sample(av.float(), T, fovy, num_steps=1)
+    with pytest.raises(ValueError, match=r"av_image: expected uint8 \[B, 3, H, W\]"):
+        model.sample(av[:, :1], T, fovy, num_steps=1)
+    with pytest.raises(ValueError, match=r"T_av_ih: expected float \[2, 4, 4\]"):
+        model.sample(av, T[:, :3], fovy, num_steps=1)
+    with pytest.raises(ValueError, match="fovy: expected float"):
+        model.sample(av, T, fovy[:1], num_steps=1)
+    with pytest.raises(TypeError, match="ih_image"):
+        model.training_loss(av, ih.float(), T, fovy)
+    with pytest.raises(ValueError, match="denoise: x_t"):
+        model.denoise(torch.randn(2, 4, 32, 32), 10, model.encode_condition(av, T, fovy))
+    with pytest.raises(ValueError, match="sampler"):
+        model.sample(av, T, fovy, sampler="euler")
+    with pytest.raises(ValueError, match="zero_terminal_snr needs"):
+        NVSConfig(prediction_type="epsilon", zero_terminal_snr=True)
+    with pytest.raises(ValueError, match="image_size 60 must be a multiple of 8"):
+        NVSConfig(image_size=60)
+
+
+# --------------------------------------------------------------------------- TensorDictModule
+def test_nvs_module_on_leading_dims_is_deterministic():
+    model = _tiny(latent="pixel", image_size=16, unet_channels=(32, 64), unet_attention=(False, True))
+    av, _, T, fovy = _batch(6, (28, 36))
+    td = TensorDict({keys.AV_IMAGE: av.reshape(2, 3, 3, 28, 36), keys.T_AV_IH: T.reshape(2, 3, 4, 4),
+                     keys.fovy_key(keys.AGENTVIEW): fovy.reshape(2, 3, 1)}, batch_size=[2, 3])
+    module = NVSModule(model, num_steps=2, seed=3, out_hw=(20, 24))
+    assert module.in_keys == [keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)]
+    assert module.out_keys == [keys.IH_IMAGE]
+    out = module(td).get(keys.IH_IMAGE)
+    assert out.shape == (2, 3, 3, 20, 24) and out.dtype == torch.uint8
+    direct = model.sample(av, T, fovy, num_steps=2, generator=torch.Generator().manual_seed(3), out_hw=(20, 24))
+    assert torch.equal(out.reshape(6, 3, 20, 24), direct)
+    module.reset_seed(3)
+    assert torch.equal(module(td.clone()).get(keys.IH_IMAGE), out)
+    with pytest.raises(KeyError, match="lacks"):
+        module(TensorDict({keys.AV_IMAGE: av}, batch_size=[6]))
+
+
+def test_save_load_nvs_roundtrip(tmp_path):
+    model = _tiny(latent="pixel")
+    with torch.no_grad():
+        model.cc_projection.bias.fill_(0.25)
+    save_nvs(tmp_path / "nvs", model)
+    loaded = load_nvs(tmp_path / "nvs")
+    assert loaded.config == model.config
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k

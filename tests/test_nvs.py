@@ -305,7 +305,7 @@ def test_wrong_inputs_give_clear_errors():
     with pytest.raises(ValueError, match="zero_terminal_snr needs"):
         NVSConfig(prediction_type="epsilon", zero_terminal_snr=True)
     with pytest.raises(ValueError, match="image_size 60 must be a multiple of 8"):
-        NVSConfig(image_size=60)
+        NVSConfig(image_size=60, latent="vae")
 
 
 # --------------------------------------------------------------------------- TensorDictModule
@@ -336,3 +336,26 @@ def test_save_load_nvs_roundtrip(tmp_path):
     assert loaded.config == model.config
     for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert torch.equal(a, b), k
+
+
+# ------------------------------------------------------------------------------------ transform
+def test_synthesize_in_hand_transform_writes_and_declares_the_in_hand_image():
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    from synih.transforms import SynthesizeInHand
+
+    model = _tiny(latent="pixel", image_size=16, unet_channels=(32, 64), unet_attention=(False, True))
+    transform = SynthesizeInHand(NVSModule(model, num_steps=1, seed=0))
+    av, _, T, fovy = _batch(2, (28, 36))
+    fov_key = keys.fovy_key(keys.AGENTVIEW)
+    spec = Composite({keys.AV_IMAGE: Bounded(0, 255, (2, 3, 28, 36), dtype=torch.uint8),
+                      keys.T_AV_IH: Unbounded((2, 4, 4)), fov_key: Unbounded((2, 1))}, shape=(2,))
+    out_spec = transform.transform_observation_spec(spec.clone())
+    assert out_spec[keys.IH_IMAGE].shape == (2, 3, 28, 36) and out_spec[keys.IH_IMAGE].dtype == torch.uint8
+    td = TensorDict({keys.AV_IMAGE: av, keys.T_AV_IH: T, fov_key: fovy}, batch_size=[2])
+    stepped = transform(td.clone())
+    assert out_spec.is_in(stepped.select(*out_spec.keys(True, True)))
+    reset = transform._reset(td.clone(), td.clone())
+    assert reset.get(keys.IH_IMAGE).shape == (2, 3, 28, 36)
+    with pytest.raises(KeyError, match="no"):
+        transform.transform_observation_spec(Composite({keys.AV_IMAGE: spec[keys.AV_IMAGE]}, shape=(2,)))

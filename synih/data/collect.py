@@ -101,14 +101,11 @@ def record_episode(env, expert, td: TensorDict, horizon: int, success_hold: int 
         frames.append(td.select(*OBS_KEYS))
         a = np.clip(np.asarray(expert.act(raw), dtype=np.float64), -1.0, 1.0)
         actions.append(a)
-        env.step(td.set(keys.ACTION, torch.as_tensor(a, dtype=torch.float32)))
+        # RobosuiteEnv observes after sim.forward() at the end of the step, so the next frame's
+        # observation is rendered at exactly the state stored with it.
+        td = env.step(td.set(keys.ACTION, torch.as_tensor(a, dtype=torch.float32)))["next"]
         success = bool(raw._check_success())
         rewards.append(float(success))
-        # robosuite samples its observables (images, proprio) at the FIRST physics substep of a
-        # control step, so a step's observation lags its end state by ~one control period.
-        # Re-read the observation at the state we store, so that replaying states[t]
-        # reproduces obs[t] (costs a second render per step).
-        td = env.reset_to_state(env.get_state())
         streak = streak + 1 if success else 0
         if streak >= success_hold:
             break

@@ -42,7 +42,7 @@ class CoffeeExpert(WaypointExpert):
         # The pod is round: grasp with the fingers closing along the machine's x axis.
         self.yaw = nearest_equivalent(m_yaw, self._eef_yaw(env), np.pi)
         self.carry_z = g.holder_top_z + 2 * g.pod_half_height + 0.03 + self.style.lift  # pod bottom height
-        self.release_z = float(self.rng.uniform(0.004, 0.012))  # pod bottom above the floor at release
+        self.release_z = float(self.rng.uniform(0.003, 0.008))  # pod bottom above the floor at release
         self.push_z = float(self.rng.uniform(0.125, 0.14))  # fingertip height behind the lid (local)
         self.push_end_y = g.hinge_y - float(self.rng.uniform(0.015, 0.03))
 
@@ -63,7 +63,7 @@ class CoffeeExpert(WaypointExpert):
 
     def _phases(self, env) -> list[Phase]:
         s, g, yaw = self.style, self.g, self.yaw
-        grasp_dz = 0.004
+        grasp_dz = 0.012  # high on the pod: the finger pads (6 mm below the grip site) clear the ring
         push_y0 = g.hinge_y + 0.5 * 2 * g.lid_half[1] + 0.035  # behind the open lid's free edge
         return [
             Phase("approach", lambda e: Target(self._pod(e) + [0, 0, s.hover], yaw, OPEN), pos_tol=0.02),

@@ -51,7 +51,7 @@ from robosuite.utils import camera_utils  # noqa: E402
 
 ROBOSUITE_TASKS = ("Lift", "PickPlaceCan", "NutAssemblySquare", "Stack")
 # Our own tasks (issue 4): robosuite registers an env class when its module is imported.
-SYNIH_TASK_MODULES = {"Coffee": "synih.envs.coffee", "MugCleanup": "synih.envs.mug_cleanup"}
+SYNIH_TASK_MODULES = {"Coffee": "synih.envs.tasks.coffee", "MugCleanup": "synih.envs.tasks.mug_cleanup"}
 TASKS = ROBOSUITE_TASKS + tuple(SYNIH_TASK_MODULES)
 
 

@@ -52,7 +52,7 @@ class NVSConfig:
 
     name: str = "small"
     image_size: int = 64
-    latent: Literal["vae", "pixel"] = "vae"
+    latent: Literal["vae", "pixel"] = "pixel"
     # UNet (diffusers UNet2DConditionModel)
     unet_channels: tuple[int, ...] = (32, 64, 128)
     unet_attention: tuple[bool, ...] = (False, False, True)
@@ -163,11 +163,11 @@ PRESETS: dict[str, dict] = {
         prediction_type="epsilon", snr_gamma=None, zero_terminal_snr=False, timestep_spacing="leading",
         drop_target="image_embedding", num_inference_steps=50, guidance_scale=3.0, eta=1.0,
     ),
-    # Latent variant at CPU size (its VAE must be trained or loaded before the denoiser learns
-    # anything useful; used for structure tests and as the LoRA-on-small-base path).
-    "small": dict(image_size=64, latent="vae"),
-    # Pixel-space variant at CPU size: the one that trains from scratch on this machine.
-    "small_pixel": dict(image_size=64, latent="pixel"),
+    # CPU size, pixel space (no VAE): the config that trains from scratch on this machine.
+    "small": dict(image_size=64, latent="pixel"),
+    # CPU size with a (32, 64) VAE, ZeroNVS's latent structure in miniature. Its VAE must be
+    # trained or loaded before the denoiser can learn anything useful.
+    "small_latent": dict(image_size=64, latent="vae"),
 }
 
 

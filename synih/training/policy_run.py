@@ -1,0 +1,87 @@
+"""Train a policy on a demonstration buffer: normalizers from its stats, window samplers, trainer.
+
+The glue between :class:`synih.data.DemoBuffer` and :class:`PolicyTrainer` that the policy stage
+(and benchmarks, notebooks) call; it knows plain arguments only, no Hydra config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from synih import keys
+from synih.data.buffer import DemoBuffer
+from synih.modules.policy import PolicyConfig, VisuomotorPolicy, cameras_for_views
+from synih.training.policy_trainer import Logger, PolicyTrainer, TrainerConfig
+
+NUM_VAL_BATCHES = 4
+
+
+def check_buffer_fits(buffer: DemoBuffer, config: PolicyConfig) -> None:
+    """One-line ValueError if the buffer's images or actions do not have the policy's shapes."""
+    frames = buffer.frames("train")
+    for key in config.image_keys:
+        if key not in frames.keys(include_nested=True):
+            raise ValueError(f"{buffer.path}: no {key!r} frames, needed by the policy's cameras {config.cameras}")
+        hw = tuple(frames.get(key).shape[-2:])
+        if hw != config.image_size:
+            raise ValueError(f"{buffer.path}: {key!r} images are {hw}, policy expects image_size={config.image_size}")
+    action_dim = frames.get(keys.ACTION).shape[-1]
+    if action_dim != config.action_dim:
+        raise ValueError(f"{buffer.path}: actions have dim {action_dim}, policy expects action_dim={config.action_dim}")
+
+
+def fit_normalizers_from_stats(policy: VisuomotorPolicy, buffer: DemoBuffer) -> VisuomotorPolicy:
+    """Set the action/proprio min-max normalizers from the buffer's stored train-split stats.
+
+    The two rows (min, max) are exactly the data's range, so ``fit_normalizers`` on them gives
+    the same map as fitting on every frame, without reading the frames.
+    """
+    stats = buffer.stats()
+    return policy.fit_normalizers(torch.stack([stats["min"], stats["max"]]))
+
+
+def train_policy(
+    buffer: DemoBuffer,
+    policy_cfg: PolicyConfig,
+    trainer_cfg: TrainerConfig,
+    run_dir,
+    views: str,
+    logger: Logger | None = None,
+    *,
+    batch_size: int = 64,
+    seed: int = 0,
+) -> Path:
+    """Train (or resume, or just return) the policy for ``views`` and return its EMA policy dir.
+
+    ``views`` decides the cameras (av -> AV, av_gtih / av_synih -> AV + IH, the same policy);
+    ``policy_cfg.cameras`` is replaced by them. Batches: ``buffer.policy_windows`` with
+    ``action_horizon = n_action_steps``; the sampler is seeded by (``seed``, resume step), so a
+    resumed run does not replay the batches it already saw. Validation: ``NUM_VAL_BATCHES``
+    fixed batches of the valid split, if there is one. ``batch_size`` is here because
+    ``TrainerConfig`` has none (the trainer consumes any iterable of batches). ``seed`` also seeds the weight init
+    (global torch RNG). Returns ``run_dir / "policy"`` (load with ``load_policy``).
+    """
+    if batch_size < 1:
+        raise ValueError(f"train_policy batch_size={batch_size}: expected >= 1")
+    config = dataclasses.replace(policy_cfg, cameras=cameras_for_views(views))
+    check_buffer_fits(buffer, config)
+    torch.manual_seed(seed)
+    policy = fit_normalizers_from_stats(VisuomotorPolicy(config), buffer)
+    trainer = PolicyTrainer(policy, trainer_cfg, run_dir, logger=logger)
+    obs_keys = (*config.image_keys, *keys.PROPRIO_KEYS)
+    window_kw = dict(obs_horizon=config.obs_horizon, pred_horizon=config.pred_horizon,
+                     action_horizon=config.n_action_steps, obs_keys=obs_keys)  # fmt: skip
+    if trainer.step < trainer_cfg.num_steps:
+        gen = torch.Generator().manual_seed(seed * 1_000_003 + trainer.step)
+        train = buffer.policy_windows("train", batch_size=batch_size, generator=gen, **window_kw)
+        val = None
+        if "valid" in buffer.splits:
+            val_windows = buffer.policy_windows("valid", batch_size=batch_size,
+                                                generator=torch.Generator().manual_seed(seed), **window_kw)  # fmt: skip
+            val = [val_windows.sample() for _ in range(NUM_VAL_BATCHES)]
+        trainer.fit(iter(train), val_batches=val)
+    return Path(run_dir) / "policy"
+

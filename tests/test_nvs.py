@@ -359,3 +359,36 @@ def test_synthesize_in_hand_transform_writes_and_declares_the_in_hand_image():
     assert reset.get(keys.IH_IMAGE).shape == (2, 3, 28, 36)
     with pytest.raises(KeyError, match="no"):
         transform.transform_observation_spec(Composite({keys.AV_IMAGE: spec[keys.AV_IMAGE]}, shape=(2,)))
+
+
+def test_loader_converts_the_full_paper_layout_on_meta_device():
+    """Every tensor of a paper-size ZeroNVS state_dict (names/shapes generated from the ldm/CLIP
+    structures) lands in the zeronvs preset with the right shape; nothing missing or left over."""
+    from zeronvs_fixture import zeronvs_layout
+
+    with torch.device("meta"):
+        cfg = NVSConfig.preset("zeronvs")
+        model = NVSModel(cfg)
+        state = {k: torch.empty(shape) for k, shape in zeronvs_layout(cfg, text_width=768).items()}
+    assert len(state) == 1938  # the tensor count of the released checkpoint
+    report = load_zeronvs_into(model, state)
+    assert report.ok and report.used_ema, report.summary()
+    assert len(report.ignored) == 12 + 2 + 686 + 6  # schedule, EMA bookkeeping, raw UNet, CLIP text
+
+
+def test_fixture_layout_equals_the_released_checkpoint_listing():
+    """The generated paper-size layout equals shared/reference/zeronvs_state_dict.json (if present)."""
+    import json
+    from pathlib import Path
+
+    from zeronvs_fixture import zeronvs_layout
+
+    candidates = [Path(__file__).parent / "data" / "zeronvs_state_dict.json",
+                  Path(__file__).parents[2] / "shared" / "reference" / "zeronvs_state_dict.json"]
+    path = next((p for p in candidates if p.is_file()), None)
+    if path is None:
+        pytest.skip("zeronvs_state_dict.json listing not available")
+    listed = json.loads(path.read_text())["tensors"]
+    ours = zeronvs_layout(NVSConfig.preset("zeronvs"), text_width=768)
+    ours["cond_stage_model.model.token_embedding.weight"] = [49408, 768]
+    assert {k: list(v) for k, v in listed.items()} == {k: list(v) for k, v in ours.items()}

@@ -168,8 +168,19 @@ SCHEDULE = ("betas", "alphas_cumprod", "alphas_cumprod_prev", "sqrt_alphas_cumpr
             "posterior_variance", "posterior_log_variance_clipped", "posterior_mean_coef1", "posterior_mean_coef2")
 
 
+def zeronvs_layout(cfg: NVSConfig, text_width: int = 16) -> dict[str, list[int]]:
+    """Every tensor name -> shape of a ZeroNVS Lightning ``state_dict`` built with ``cfg``'s sizes
+    (at the zeronvs preset with text_width=768 this is the released file's layout)."""
+    unet = ldm_unet_shapes(cfg)
+    layout = {k: [1000] for k in SCHEDULE} | unet | {"model_ema.decay": [], "model_ema.num_updates": []}
+    layout |= {"model_ema." + k[len("model."):].replace(".", ""): v for k, v in unet.items()}
+    layout |= ldm_vae_shapes(cfg) | openai_clip_shapes(cfg, text_width)
+    return layout | {"cc_projection.weight": [cfg.embed_dim, cfg.embed_dim + POSE_DIM], "cc_projection.bias": [cfg.embed_dim]}
+
+
 def tiny_zeronvs_state_dict(cfg: NVSConfig | None = None, seed: int = 0) -> dict[str, torch.Tensor]:
-    """The whole Lightning ``state_dict`` (schedule buffers, UNet, EMA copy, VAE, CLIP, cc_projection)."""
+    """The whole Lightning ``state_dict`` (schedule buffers, UNet, EMA copy, VAE, CLIP, cc_projection),
+    random values; the EMA copy differs from the raw UNet so tests can tell which one was loaded."""
     cfg = cfg or tiny_config()
     g = torch.Generator().manual_seed(seed)
 
@@ -177,15 +188,20 @@ def tiny_zeronvs_state_dict(cfg: NVSConfig | None = None, seed: int = 0) -> dict
         t = torch.randn(shape, generator=g)
         return t / max(1.0, float(torch.tensor(shape[1:]).prod()) ** 0.5) if len(shape) > 1 else t
 
-    sd = {k: torch.linspace(1e-4, 2e-2, 1000) for k in SCHEDULE}
-    unet = {k: rnd(v) for k, v in ldm_unet_shapes(cfg).items()}
-    sd |= unet
-    sd |= {"model_ema.decay": torch.tensor(0.9999), "model_ema.num_updates": torch.tensor(10, dtype=torch.int32)}
-    sd |= {"model_ema." + k[len("model."):].replace(".", ""): v + 0.5 * rnd(list(v.shape)) for k, v in unet.items()}
-    sd |= {k: rnd(v) for k, v in ldm_vae_shapes(cfg).items()}
-    sd |= {k: rnd(v) for k, v in openai_clip_shapes(cfg).items()}
-    sd["cc_projection.weight"] = rnd([cfg.embed_dim, cfg.embed_dim + POSE_DIM])
-    sd["cc_projection.bias"] = rnd([cfg.embed_dim])
+    sd = {}
+    for k, shape in zeronvs_layout(cfg).items():
+        if k in SCHEDULE:
+            sd[k] = torch.linspace(1e-4, 2e-2, 1000)
+        elif k == "model_ema.num_updates":
+            sd[k] = torch.tensor(10, dtype=torch.int32)
+        elif k == "model_ema.decay":
+            sd[k] = torch.tensor(0.9999)
+        elif k.startswith("model_ema."):
+            continue
+        else:
+            sd[k] = rnd(shape)
+    for k in ldm_unet_shapes(cfg):
+        sd["model_ema." + k[len("model."):].replace(".", "")] = sd[k] + 0.5 * rnd(list(sd[k].shape))
     return sd
 
 

@@ -33,6 +33,33 @@ collect:
   val_ratio: 0.1
   seed: 0
 
+policy:              # the policy architecture (PolicyConfig) + its training; paper values, profiles shrink them
+  obs_horizon: 2
+  n_action_steps: 8
+  crop_ratio: 0.9
+  width: 64           # ResNet-18 base width (64 = the real ResNet-18)
+  stem_pool: true
+  pool: spatial_softmax
+  down_dims: [256, 512, 1024]
+  batch_size: 256
+  train:              # TrainerConfig
+    num_steps: 100000
+    lr: 1.0e-4
+    warmup_steps: 500
+    checkpoint_every: 5000
+    val_every: 2000
+    log_every: 100
+
+eval:
+  num_seeds: 50       # seeds seed_start.. (demonstrations use seeds >= 10_000_000)
+  seed_start: 0
+  repeats: 3          # per seed, differing only in the policy's sampling noise
+  max_steps: ${task.horizon}
+  workers: 2
+  nvs_frames: 256     # held-out frames for the NVS PSNR / SSIM
+
+profile_name: ${hydra:runtime.choices.profile}
+
 artifacts:
   root: ${data.root}/artifacts   # trained models cached by a hash of the config that made them
 

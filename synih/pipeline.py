@@ -3,14 +3,21 @@
 Only this module (and train.py) reads the Hydra config; it turns it into the plain arguments and
 dataclasses of the lower layers. ``stage=all`` runs every stage whose artifact is missing and
 reuses the others; naming a stage runs it (collection then extends the file to
-``collect.num_demos``).
+``collect.num_demos``; training stages resume or reuse their cached artifact).
+
+Artifacts (``artifacts.root/<kind>/<hash>/``) are keyed by the config entries that define them
+plus the demonstration file's fingerprint, so ``views=av_gtih`` and ``views=av_synih`` share one
+dual-view policy and a sweep trains each model once.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
+import time
 from pathlib import Path
+from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -25,42 +32,244 @@ def demos_path(cfg: DictConfig) -> Path:
     return Path(cfg.data.root) / cfg.task.name / "demos.hdf5"
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str) -> str:
     if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
 
 
+def _plain(node) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+def dataclass_from(cls, values: dict | DictConfig | None, where: str, **fixed):
+    """``cls(**values, **fixed)``, with a one-line error naming the config key of a typo."""
+    values = dict(_plain(values) or {})
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"config {where}: unknown key(s) {unknown}; valid keys: {sorted(names)}")
+    return cls(**{**values, **fixed})
+
+
+# --------------------------------------------------------------------------------- collect
 def stage_collect(cfg: DictConfig) -> Path:
     """Write (or extend to) ``collect.num_demos`` successful expert demonstrations."""
     from synih.data.collect import collect_demos
 
     path = demos_path(cfg)
     summary = collect_demos(
-        cfg.task.env_name,
-        path,
-        int(cfg.collect.num_demos),
-        image_size=int(cfg.env.image_size),
-        workers=int(cfg.collect.workers),
-        seed=int(cfg.collect.seed),
-        horizon=int(cfg.task.horizon),
-        val_ratio=float(cfg.collect.val_ratio),
-        cheap_render=bool(cfg.env.cheap_render),
+        cfg.task.env_name, path, int(cfg.collect.num_demos), image_size=int(cfg.env.image_size),
+        workers=int(cfg.collect.workers), seed=int(cfg.collect.seed), horizon=int(cfg.task.horizon),
+        val_ratio=float(cfg.collect.val_ratio), cheap_render=bool(cfg.env.cheap_render),
     )
     print(f"[collect] {summary.total_demos} demos of {cfg.task.name} in {path} "
           f"({summary.demos} new, {summary.failures} failed attempts, {summary.seconds_per_demo:.1f} s/demo)")
     return path
 
 
+def ensure_demos(cfg: DictConfig) -> Path:
+    path = demos_path(cfg)
+    if not path.exists():
+        return stage_collect(cfg)
+    return path
+
+
+def _buffer(cfg: DictConfig):
+    from synih.data.buffer import fingerprint, load_buffer
+
+    path = ensure_demos(cfg)
+    return load_buffer(path), fingerprint(path)
+
+
+def _logger(cfg: DictConfig, run_dir: Path, name: str):
+    from synih.logger import RunLogger
+
+    tags = [cfg.task.name, cfg.views.name, cfg.backbone.name, cfg.nvs.name]
+    return RunLogger(cfg.logger.name, run_dir, name, project=cfg.logger.get("project", "synih"),
+                     group=cfg.logger.get("group"), tags=tags, mode=cfg.logger.get("mode", "offline"),
+                     config=_plain(cfg))
+
+
+# --------------------------------------------------------------------------------- nvs
+def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
+    return {"task": cfg.task.name, "data": data_fp, "nvs": _plain(cfg.nvs), "image_size": cfg.env.image_size,
+            "seed": cfg.seed}
+
+
+def stage_nvs(cfg: DictConfig) -> Path:
+    """Train (or reuse) the synthesizer of ``nvs=``; returns its model directory."""
+    from synih.artifacts import Artifact
+    from synih.modules.nvs import NVSConfig
+    from synih.training.nvs_trainer import NVSTrainerConfig, train_nvs
+
+    buffer, fp = _buffer(cfg)
+    art = Artifact(cfg.artifacts.root, "nvs", nvs_spec(cfg, fp))
+    if art.done:
+        print(f"[nvs] reusing {art.dir}")
+        return art.dir / "nvs"
+    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
+    trainer_cfg = dataclass_from(NVSTrainerConfig, cfg.nvs.train, "nvs.train", device=resolve_device(cfg.device),
+                                 seed=int(cfg.seed))
+    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
+
+    def build(d: Path):
+        logger = _logger(cfg, d, f"nvs-{cfg.task.name}-{cfg.nvs.name}")
+        t0 = time.time()
+        try:
+            train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger, base_dir=base)
+        finally:
+            logger.finish()
+        print(f"[nvs] trained {cfg.nvs.name} on {cfg.task.name} in {time.time() - t0:.0f} s -> {d / 'nvs'}")
+
+    art.build(build)
+    return art.dir / "nvs"
+
+
+# --------------------------------------------------------------------------------- policy
+def policy_cameras(views: str) -> tuple[str, ...]:
+    from synih.modules.policy import cameras_for_views
+
+    return cameras_for_views(views)
+
+
+def policy_spec(cfg: DictConfig, views: str, data_fp: dict) -> dict:
+    return {"task": cfg.task.name, "data": data_fp, "cameras": list(policy_cameras(views)),
+            "backbone": _plain(cfg.backbone), "policy": _plain(cfg.policy), "pred_horizon": cfg.task.pred_horizon,
+            "image_size": cfg.env.image_size, "seed": cfg.seed}
+
+
+def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
+    """Train (or reuse) the policy for ``views`` (default ``cfg.views.name``); av_gtih and
+    av_synih map to the same dual-view policy. Returns the EMA policy directory."""
+    from synih.artifacts import Artifact
+    from synih.modules.policy import PolicyConfig
+    from synih.training.policy_run import train_policy
+    from synih.training.policy_trainer import TrainerConfig
+
+    views = views or cfg.views.name
+    buffer, fp = _buffer(cfg)
+    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, views, fp))
+    if art.done:
+        print(f"[policy] reusing {art.dir} ({views})")
+        return art.dir / "policy"
+    model = {k: v for k, v in _plain(cfg.policy).items() if k not in ("train", "batch_size")}
+    backbone = {k: v for k, v in _plain(cfg.backbone).items() if k != "name"}
+    size = int(cfg.env.image_size)
+    policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
+                                image_size=(size, size), pred_horizon=int(cfg.task.pred_horizon))
+    trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
+
+    def build(d: Path):
+        logger = _logger(cfg, d, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}")
+        t0 = time.time()
+        try:
+            train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,
+                         batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed))
+        finally:
+            logger.finish()
+        print(f"[policy] trained {views} {cfg.backbone.name} on {cfg.task.name} in {time.time() - t0:.0f} s -> {d / 'policy'}")
+
+    art.build(build)
+    return art.dir / "policy"
+
+
+# --------------------------------------------------------------------------------- eval
+def run_dir() -> Path:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # not under Hydra (a notebook)
+        return Path("outputs")
+
+
+def stage_eval(cfg: DictConfig) -> Path:
+    """Evaluate ``views`` on the protocol's seeds; writes ``results.json`` in the run directory."""
+    from synih.envs import EnvConfig
+    from synih.evaluate import build_results, eval_seeds, write_results
+    from synih.report import format_results
+    from synih.rollout import evaluate_policy
+
+    views = cfg.views.name
+    seeds = eval_seeds(int(cfg.eval.num_seeds), int(cfg.eval.seed_start))
+    size = int(cfg.env.image_size)
+    env_cfg = EnvConfig(env_name=cfg.task.env_name, robot=cfg.task.robot, image_size=size,
+                        render_cameras=tuple(cfg.views.render_cameras), horizon=int(cfg.eval.max_steps),
+                        control_freq=int(cfg.env.control_freq), cheap_render=bool(cfg.env.cheap_render),
+                        seed=int(cfg.eval.seed_start))
+    kw = dict(seeds=seeds, repeats=int(cfg.eval.repeats), max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers))
+    policy_dir = stage_policy(cfg, views)
+    nvs_metrics, av_only, transform = None, None, None
+    if cfg.views.in_hand_source == "nvs":
+        nvs_dir = stage_nvs(cfg)
+        nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
+        transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
+        av_only = evaluate_policy(stage_policy(cfg, "av"), env_cfg, **kw)
+    t0 = time.time()
+    direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, **kw)
+    print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s")
+    if transform is not None:
+        nvs_metrics["ms_per_frame"] = transform.ms_per_frame()
+    results = build_results(cfg.task.name, views, cfg.backbone.name, seeds, direct, av_only=av_only, nvs=nvs_metrics,
+                            max_steps=int(cfg.eval.max_steps), profile=cfg.profile_name)
+    path = write_results(run_dir(), results)
+    print(format_results([results]))
+    print(f"[eval] results -> {path}")
+    return path
+
+
+def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
+    """Held-out PSNR / SSIM of the synthesizer (and its two baselines) on the valid demos."""
+    from synih.modules.nvs import load_nvs
+    from synih.nvs_eval import evaluate_nvs
+
+    buffer, _ = _buffer(cfg)
+    sampler = dict(_plain(cfg.nvs.sampler) or {})
+    m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=sampler.get("num_steps"),
+                     guidance_scale=sampler.get("guidance_scale"), max_frames=int(cfg.eval.nvs_frames))
+    return {"psnr": m["psnr"], "ssim": m["ssim"], "baselines": m.get("baselines", {})}
+
+
+class SynthesisFactory:
+    """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
+    where the batched env's observations arrive); keeps the time spent per synthesized frame."""
+
+    def __init__(self, nvs_dir: str, sampler: dict, device: str):
+        self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
+        self.transforms = []
+
+    def __call__(self):
+        from synih.modules.nvs import NVSModule, load_nvs
+        from synih.transforms import SynthesizeInHand
+
+        module = NVSModule(load_nvs(self.nvs_dir), num_steps=self.sampler.get("num_steps"),
+                           guidance_scale=self.sampler.get("guidance_scale"), sampler=self.sampler.get("name", "ddim"))
+        transform = SynthesizeInHand(module, device=self.device)
+        self.transforms.append(transform)
+        return transform
+
+    def ms_per_frame(self) -> float:
+        frames = sum(t.frames for t in self.transforms)
+        return 1000.0 * sum(t.seconds for t in self.transforms) / max(frames, 1)
+
+
+# --------------------------------------------------------------------------------- entry
 def run(cfg: DictConfig) -> None:
     """Run ``cfg.stage`` (see module docstring)."""
     if cfg.stage not in STAGES:
         raise ValueError(f"stage={cfg.stage!r}: expected one of {', '.join(STAGES)}")
     torch.manual_seed(int(cfg.seed))
+    torch.set_num_threads(int(cfg.get("threads") or os.cpu_count() or 1))
     os.environ.setdefault("MUJOCO_GL", "egl")
-    log.debug("config:\n%s", OmegaConf.to_yaml(cfg))
     stage = cfg.stage
-    if stage == "collect" or (stage == "all" and not demos_path(cfg).exists()):
+    if stage == "collect":
         stage_collect(cfg)
-    elif stage == "all":
-        print(f"[collect] reusing {demos_path(cfg)}")
+    elif stage == "nvs":
+        stage_nvs(cfg)
+    elif stage == "policy":
+        stage_policy(cfg)
+    else:  # eval, all: eval builds (or reuses) everything it needs, collection included
+        if stage == "all" and demos_path(cfg).exists():
+            print(f"[collect] reusing {demos_path(cfg)}")
+        stage_eval(cfg)

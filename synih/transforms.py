@@ -8,6 +8,8 @@ image under keys.IH_IMAGE (the key the policy reads), declared in the observatio
 
 from __future__ import annotations
 
+import time
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
@@ -28,6 +30,14 @@ class SynthesizeInHand(ModuleTransform):
         if device is not None:
             nvs.model.to(device)
         super().__init__(module=nvs, no_grad=True, observation_spec_transform=self._add_spec)
+        self.frames, self.seconds = 0, 0.0  # synthesized frames and wall time spent on them
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        t0 = time.perf_counter()
+        out = super()._call(next_tensordict)
+        self.seconds += time.perf_counter() - t0
+        self.frames += max(next_tensordict.numel(), 1)
+        return out
 
     def _add_spec(self, observation_spec: Composite) -> Composite:
         av_key, pose_key, fov_key = self.module.in_keys
@@ -43,3 +53,8 @@ class SynthesizeInHand(ModuleTransform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return self._call(tensordict_reset)
+
+    @property
+    def ms_per_frame(self) -> float:
+        """Mean synthesis latency so far (model + transfers), per frame of the batch."""
+        return 1000.0 * self.seconds / max(self.frames, 1)

@@ -142,7 +142,7 @@ def test_coffee_lid_closes_under_a_push(coffee):
 
 @pytest.mark.parametrize("height", [0.03, 0.12])
 def test_coffee_dropped_pod_lands_in_holder(coffee, height):
-    _seat_pod(coffee, offset=(0.003, -0.002, height))
+    _seat_pod(coffee, offset=(0.003, -0.002, height), lid=coffee.geometry.lid_open)
     floor, _ = coffee.holder_frame()
     lowest = np.inf
     for _ in range(30):
@@ -156,7 +156,7 @@ def test_coffee_dropped_pod_lands_in_holder(coffee, height):
 def test_coffee_pod_dropped_on_ring_stays_out(coffee):
     g = coffee.geometry
     # Centre over the ring wall: it must not pass through the wall into the holder.
-    _seat_pod(coffee, offset=(g.holder_inner_radius + g.holder_wall / 2, 0, g.holder_height + 0.01))
+    _seat_pod(coffee, offset=(g.holder_inner_radius + g.holder_wall / 2, 0, g.holder_height + 0.01), lid=g.lid_open)
     _hold_still(coffee, 30)
     floor, _ = coffee.holder_frame()
     assert np.isfinite(coffee.sim.data.qpos).all()
@@ -238,8 +238,8 @@ def test_mug_set_in_open_drawer_rides_with_it(mug):
     _place_mug(mug, drawer=-0.14, offset=(0, 0, 0.02))
     _hold_still(mug, 15)
     assert mug.mug_on_drawer_bottom() and mug.mug_upright()
-    for _ in range(60):  # push the drawer shut with the mug inside: the mug must clear the roof
-        mug.sim.data.qfrc_applied[mug.slide_qvel_addr] = 15.0
+    for _ in range(60):  # close the drawer gently (a spring to 0) with the mug inside: it clears the roof
+        mug.sim.data.qfrc_applied[mug.slide_qvel_addr] = 1.0 - 60.0 * mug.drawer_qpos
         mug.step(np.zeros(mug.action_dim))
     mug.sim.data.qfrc_applied[mug.slide_qvel_addr] = 0.0
     _hold_still(mug, 5)
@@ -270,7 +270,78 @@ def test_replay_from_model_xml_reproduces_poses(name):
     dst.reset_from_xml_string(xml)
     dst.sim.set_state_from_flattened(state)
     dst.sim.forward()
-    np.testing.assert_allclose(_poses(dst, bodies), expected, atol=1e-7)
+    np.testing.assert_allclose(_poses(dst, bodies), expected, atol=1e-5)  # the xml keeps ~6 digits
     assert dst._check_success() == src._check_success()
     src.close()
     dst.close()
+
+
+# ------------------------------------------------------------------------- the TorchRL route
+def _colour_fraction(img, rgb_test) -> float:
+    """Fraction of pixels of a uint8 [3, H, W] image whose (r, g, b) satisfy ``rgb_test``."""
+    r, g, b = (img[i].float() for i in range(3))
+    return rgb_test(r, g, b).float().mean().item()
+
+
+PROP_COLOURS = {  # the parts that must be visible in the agent view at 84 px (objects.py colours)
+    "Coffee": {"red lid": lambda r, g, b: (r > 120) & (g < 60) & (b < 60),
+               "amber pod": lambda r, g, b: (r > 150) & (g > 70) & (g < 170) & (b < 60),
+               "dark machine": lambda r, g, b: (r < 70) & (g < 70) & (b < 80) & ((b - r).abs() < 25)},
+    "MugCleanup": {"navy cabinet": lambda r, g, b: (b > 90) & (b > r + 50),
+                   "green mug": lambda r, g, b: (g > 90) & (g > r + 40) & (g > b + 30),
+                   "sand drawer front": lambda r, g, b: (r > 170) & (g > 140) & (b < 150) & (r > b + 40)},
+}
+
+
+@pytest.fixture(scope="module", params=["Coffee", "MugCleanup"])
+def torchrl_env(request):
+    from synih.envs import EnvConfig, make_env
+
+    env = make_env(EnvConfig(request.param, image_size=84, horizon=6, seed=0))
+    yield env
+    env.close()
+
+
+def test_torchrl_env_specs_images_and_replay(torchrl_env):
+    from torchrl.envs.utils import check_env_specs
+
+    from synih import keys
+
+    name = torchrl_env.config.env_name
+    check_env_specs(torchrl_env)
+    td = torchrl_env.reset()
+    for key in (keys.AV_IMAGE, keys.IH_IMAGE):
+        img = td[key]
+        assert img.shape == (3, 84, 84) and img.dtype.is_floating_point is False
+        high_freq = (img[:, 1:].float() - img[:, :-1].float()).abs().mean().item()
+        assert high_freq < 30 and img.float().std() > 10, f"{name} {key}: noise or blank"
+    av = td[keys.AV_IMAGE]
+    rows = av.shape[1] // 4
+    assert av[:, -rows:].float().mean() > av[:, :rows].float().mean() + 30, f"{name}: agent view not upright"
+    for part, test in PROP_COLOURS[name].items():
+        assert _colour_fraction(av, test) > 0.002, f"{name}: {part} not visible in the 84 px agent view"
+    # Replay: a later state from its own model xml reproduces images and camera poses.
+    torchrl_env.rollout(4, break_when_any_done=False)
+    state, xml = torchrl_env.get_state(), torchrl_env.model_xml()
+    obs = torchrl_env.reset_to_state(state)
+    torchrl_env.reset()  # a new placement
+    replayed = torchrl_env.reset_to_state(state, model_file=xml)
+    for key in (keys.AV_IMAGE, keys.IH_IMAGE):
+        diff = (replayed[key].int() - obs[key].int()).abs()
+        assert diff.float().mean() < 0.5 and diff.max() <= 8, f"{name} {key}: replay differs ({diff.max()})"
+    for cam in keys.CAMERAS:
+        np.testing.assert_allclose(replayed[keys.extrinsic_key(cam)], obs[keys.extrinsic_key(cam)], atol=1e-5)
+
+
+# -------------------------------------------------------------------------------- the experts
+@pytest.mark.parametrize("name,seed", [("Coffee", 0), ("MugCleanup", 0)])
+def test_expert_solves_task(name, seed):
+    import synih.envs.experts_mimicgen  # noqa: F401  (registers the experts)
+    from synih.envs.experts import make_expert, run_expert_episode
+
+    env = _make(name, seed=seed)
+    env.reset()
+    result = run_expert_episode(env, make_expert(name, np.random.default_rng(seed)), env.horizon)
+    assert result.success, f"{name} expert failed on seed {seed} after {result.steps} steps"
+    assert result.actions.shape == (result.steps, 7) and np.abs(result.actions).max() <= 1.0
+    env.close()

@@ -22,6 +22,25 @@ from synih.envs.experts.base import CLOSED, OPEN, Phase, Target, WaypointExpert,
 from synih.envs.experts.registry import register_expert
 
 
+class _Latch:
+    """Per-episode memory of the gripper's xy and yaw when a vertical move starts.
+
+    A lift whose xy target follows the held object (or the gripper itself) has no xy feedback:
+    the OSC drifts sideways while it lifts. Holding the xy where the move began corrects that."""
+
+    def __init__(self):
+        self.saved: dict[str, tuple[np.ndarray, float]] = {}
+
+    def up(self, env, key: str, z: float, grip: float) -> Target:
+        """Target at world height z above the xy (and with the yaw) the gripper had when this
+        ``key`` was first asked for in the episode."""
+        if key not in self.saved:
+            pos, R = eef_pose(env)
+            self.saved[key] = (pos[:2].copy(), yaw_of(R))
+        xy, yaw = self.saved[key]
+        return Target(np.r_[xy, z], yaw, grip)
+
+
 def _frame(env, body_id: int) -> tuple[np.ndarray, np.ndarray, float]:
     """World origin (3,), rotation (3, 3) and yaw (rad) of a prop's body frame."""
     p = env.sim.data.body_xpos[body_id].copy()
@@ -38,11 +57,14 @@ class CoffeeExpert(WaypointExpert):
     def _setup(self, env) -> None:
         g = env.geometry
         self.g = g
+        self.latch = _Latch()
         _, _, m_yaw = _frame(env, env.holder_body_id)
         # The pod is round: grasp with the fingers closing along the machine's x axis.
         self.yaw = nearest_equivalent(m_yaw, self._eef_yaw(env), np.pi)
         self.carry_z = g.holder_top_z + 2 * g.pod_half_height + 0.03 + self.style.lift  # pod bottom height
-        self.release_z = float(self.rng.uniform(0.003, 0.008))  # pod bottom above the floor at release
+        # Pod bottom above the floor at release: the finger bodies reach ~1 cm below the grip site
+        # and outside the ring's radius, so the pod is let go before they touch the ring top.
+        self.release_z = float(self.rng.uniform(0.011, 0.016))
         self.push_z = float(self.rng.uniform(0.125, 0.14))  # fingertip height behind the lid (local)
         self.push_end_y = g.hinge_y - float(self.rng.uniform(0.015, 0.03))
 
@@ -63,22 +85,22 @@ class CoffeeExpert(WaypointExpert):
 
     def _phases(self, env) -> list[Phase]:
         s, g, yaw = self.style, self.g, self.yaw
-        grasp_dz = 0.012  # high on the pod: the finger pads (6 mm below the grip site) clear the ring
+        grasp_dz = 0.012  # grasp high on the pod so it can go deep into the ring before release
         push_y0 = g.hinge_y + 0.5 * 2 * g.lid_half[1] + 0.035  # behind the open lid's free edge
         return [
             Phase("approach", lambda e: Target(self._pod(e) + [0, 0, s.hover], yaw, OPEN), pos_tol=0.02),
             Phase("descend", lambda e: Target(self._pod(e) + [0, 0, grasp_dz], yaw, OPEN), pos_tol=0.005),
             Phase("grasp", lambda e: Target(self._pod(e) + [0, 0, grasp_dz], yaw, CLOSED), pos_tol=1.0,
                   min_steps=10),
-            Phase("lift", lambda e: Target(np.r_[self._pod(e)[:2], self._m(e, (0, 0, self.carry_z + 0.02))[2]],
-                                           yaw, CLOSED), pos_tol=0.02),
+            Phase("lift", lambda e: self.latch.up(e, "lift", self._m(e, (0, 0, self.carry_z + 0.04))[2], CLOSED),
+                  pos_tol=0.02),
             Phase("move", lambda e: self._carry_pod(e, g.floor_z + self.carry_z, CLOSED), pos_tol=0.004,
                   yaw_tol=np.pi, max_steps=100),
             Phase("insert", lambda e: self._carry_pod(e, g.floor_z + self.release_z, CLOSED), pos_tol=0.003,
                   yaw_tol=np.pi, max_steps=30),
             Phase("release", lambda e: self._hold(e, OPEN), pos_tol=1.0, yaw_tol=np.pi, min_steps=15),
-            Phase("rise", lambda e: Target(np.r_[eef_pose(e)[0][:2], self._m(e, (0, 0, 0.25))[2]], yaw, OPEN),
-                  pos_tol=0.03, yaw_tol=np.pi),
+            Phase("rise", lambda e: self.latch.up(e, "rise", self._m(e, (0, 0, 0.25))[2], OPEN), pos_tol=0.03,
+                  yaw_tol=np.pi),
             Phase("behind_lid", lambda e: Target(self._m(e, (0, push_y0, 0.25)), yaw, CLOSED), pos_tol=0.015),
             Phase("lower_behind", lambda e: Target(self._m(e, (0, push_y0, self.push_z)), yaw, CLOSED),
                   pos_tol=0.008),
@@ -97,6 +119,7 @@ class MugCleanupExpert(WaypointExpert):
 
     def _setup(self, env) -> None:
         g = self.g = env.geometry
+        self.latch = _Latch()
         _, _, c_yaw = _frame(env, env.housing_body_id)
         # Closed fingers side by side along the cabinet's y axis fit the pull's gap.
         self.pull_yaw = nearest_equivalent(c_yaw + np.pi / 2, self._eef_yaw(env), np.pi)
@@ -133,14 +156,17 @@ class MugCleanupExpert(WaypointExpert):
         return nearest_equivalent(yaw_of(R) + np.pi / 2, self._eef_yaw(env), np.pi)
 
     def _carry_mug(self, env, bottom_z: float) -> Target:
-        """Gripper target putting the mug's bottom centre over the tray centre at height bottom_z."""
+        """Gripper target putting the mug's bottom centre over the tray centre at height bottom_z,
+        with the hand turned so its long side (the finger axis) runs across the slide: along the
+        slide it would reach over the tray's end into the cabinet."""
         g = self.g
         goal = self._d(env, (g.drawer_center_x + self.place_offset[0], self.place_offset[1], bottom_z))
-        return self._carry(env, self._mug_bottom(env), 0.0, goal, 0.0, None, CLOSED)
-
-    def _up(self, env, grip: float) -> Target:
         pos, R = eef_pose(env)
-        return Target(np.r_[pos[:2], self._c(env, (0, 0, self.high_z))[2]], yaw_of(R), grip)
+        yaw = nearest_equivalent(self.pull_yaw, yaw_of(R), np.pi)
+        return Target(pos + goal - self._mug_bottom(env), yaw, CLOSED)
+
+    def _high(self, env, key: str, grip: float) -> Target:
+        return self.latch.up(env, key, self._c(env, (0, 0, self.high_z))[2], grip)
 
     def _phases(self, env) -> list[Phase]:
         s, g, py = self.style, self.g, self.pull_yaw
@@ -159,19 +185,22 @@ class MugCleanupExpert(WaypointExpert):
             Phase("hook", hook, pos_tol=0.006),
             Phase("pull", lambda e: Target(self._c(e, (self.open_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.018,
                   max_steps=100),
-            Phase("unhook", lambda e: self._up(e, CLOSED), pos_tol=0.02, yaw_tol=np.pi),
-            Phase("approach_mug", lambda e: mug_target(e, s.hover, OPEN), pos_tol=0.02),
+            Phase("unhook", lambda e: self._high(e, "unhook", CLOSED), pos_tol=0.02, yaw_tol=np.pi),
+            # Over the mug high enough to clear the open drawer's panel, then down to it.
+            Phase("approach_mug", lambda e: mug_target(e, self._c(e, (0, 0, self.high_z))[2] - self._mug(e)[2], OPEN),
+                  pos_tol=0.02),
+            Phase("hover_mug", lambda e: mug_target(e, s.hover, OPEN), pos_tol=0.015),
             Phase("descend_mug", lambda e: mug_target(e, grasp_dz, OPEN), pos_tol=0.005),
             Phase("grasp", lambda e: mug_target(e, grasp_dz, CLOSED), pos_tol=1.0, min_steps=10),
-            Phase("lift", lambda e: Target(np.r_[self._mug(e)[:2], self._c(e, (0, 0, self.carry_z + g.mug_half_height + 0.02))[2]],
-                                           mug_yaw["yaw"], CLOSED), pos_tol=0.02),
-            Phase("move", lambda e: self._carry_mug(e, self.carry_z), pos_tol=0.008, yaw_tol=np.pi, max_steps=100),
-            Phase("lower", lambda e: self._carry_mug(e, self.place_z), pos_tol=0.005, yaw_tol=np.pi, max_steps=30),
+            Phase("lift", lambda e: self.latch.up(e, "lift", self._c(e, (0, 0, self.carry_z + 0.06))[2], CLOSED),
+                  pos_tol=0.02),
+            Phase("move", lambda e: self._carry_mug(e, self.carry_z), pos_tol=0.008, yaw_tol=0.1, max_steps=100),
+            Phase("lower", lambda e: self._carry_mug(e, self.place_z), pos_tol=0.005, yaw_tol=0.1, max_steps=30),
             Phase("release", lambda e: self._hold(e, OPEN), pos_tol=1.0, yaw_tol=np.pi, min_steps=15),
-            Phase("rise", lambda e: self._up(e, OPEN), pos_tol=0.02, yaw_tol=np.pi),
+            Phase("rise", lambda e: self._high(e, "rise", OPEN), pos_tol=0.02, yaw_tol=np.pi),
             Phase("over_pull_again", over_pull, pos_tol=0.015),
             Phase("hook_again", hook, pos_tol=0.006),
             Phase("push", lambda e: Target(self._c(e, (self.close_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.01,
                   max_steps=100),
-            Phase("retreat", lambda e: self._up(e, CLOSED), pos_tol=0.02, yaw_tol=np.pi),
+            Phase("retreat", lambda e: self._high(e, "retreat", CLOSED), pos_tol=0.02, yaw_tol=np.pi),
         ]

@@ -10,12 +10,14 @@ from .registry import register_expert
 
 _WALL_TOP = 0.10  # bin walls rise 0.10 m above the bin origin
 _CAN_BELOW = 0.06  # can centre to bottom
+# Grasp above the can's centre: lower, the palm lands on the can's top (0.04 m above the centre).
+_GRASP_UP = (0.008, 0.018)
 
 
 @register_expert("PickPlaceCan")
 class CanExpert(WaypointExpert):
     env_name = "PickPlaceCan"
-    grasp_offset_max = np.array([0.004, 0.004, 0.006])
+    grasp_offset_max = np.array([0.004, 0.004, 0.002])
 
     def _setup(self, env) -> None:
         self.body_id = env.obj_body_id[env.objects[env.object_id].name]
@@ -31,9 +33,10 @@ class CanExpert(WaypointExpert):
         self.carry_z = env.bin2_pos[2] + _WALL_TOP + _CAN_BELOW + 0.03 + self.style.lift
         self.drop_z = env.bin2_pos[2] + _WALL_TOP + _CAN_BELOW - float(self.rng.uniform(0.0, 0.02))
         self.yaw = self._eef_yaw(env)
+        self.grasp_up = np.array([0.0, 0.0, self.rng.uniform(*_GRASP_UP)])
 
     def _can(self, env) -> np.ndarray:
-        return env.sim.data.body_xpos[self.body_id] + self.style.grasp_offset
+        return env.sim.data.body_xpos[self.body_id] + self.grasp_up + self.style.grasp_offset
 
     def _carry_to(self, env, z: float, grip: float) -> Target:
         can = env.sim.data.body_xpos[self.body_id]

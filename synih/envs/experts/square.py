@@ -12,6 +12,9 @@ from .registry import register_expert
 _PEG_TOP = 0.10  # peg half height above its body origin
 _NUT_HALF = 0.01  # nut half thickness
 _HANDLE = np.array([0.054, 0.0, 0.0])  # handle site in the nut frame
+# Grasp this far out along the handle (it spans 0.029..0.079 m from the centre, the nut's wall
+# ends at 0.044 m): closer in, a finger lands on the wall.
+_GRASP_OUT = np.array([0.008, 0.0, 0.0])
 # Window of wrist yaw (rad, relative to the start) the Panda's 7th joint allows with margin:
 # measured: the OSC holds a downward grip from -2.0 to +3.5 rad (joint 7 hits its limits beyond).
 _YAW_WINDOW = (-1.8, 3.3)
@@ -21,7 +24,7 @@ _RAD_COST = 0.015  # metres of reach one radian of wrist rotation is worth when 
 @register_expert("NutAssemblySquare")
 class SquareExpert(WaypointExpert):
     env_name = "NutAssemblySquare"
-    grasp_offset_max = np.array([0.006, 0.003, 0.002])  # along the handle, across it, height
+    grasp_offset_max = np.array([0.005, 0.002, 0.002])  # along the handle, across it, height
 
     def _setup(self, env) -> None:
         nut = env.nuts[env.nut_id]
@@ -60,7 +63,7 @@ class SquareExpert(WaypointExpert):
 
     def _handle(self, env) -> np.ndarray:
         _, R = body_pose(env, self.nut_id)
-        return env.sim.data.site_xpos[self.handle_id] + R @ self.style.grasp_offset
+        return env.sim.data.site_xpos[self.handle_id] + R @ (_GRASP_OUT + self.style.grasp_offset)
 
     def _over_peg(self, env, z: float, grip: float) -> Target:
         nut_pos, nut_R = body_pose(env, self.nut_id)

@@ -8,6 +8,7 @@ from .base import CLOSED, OPEN, Phase, Target, WaypointExpert, body_pose, neares
 from .registry import register_expert
 
 _A_HALF, _B_HALF = 0.02, 0.025  # cube half sizes in robosuite's Stack
+_NEAR = 0.10  # cube B this close (m, centres): close the fingers across the A-B line, not along it
 
 
 @register_expert("Stack")
@@ -15,8 +16,17 @@ class StackExpert(WaypointExpert):
     env_name = "Stack"
 
     def _setup(self, env) -> None:
-        _, R = body_pose(env, env.cubeA_body_id)
+        a_pos, R = body_pose(env, env.cubeA_body_id)
+        b_pos = env.sim.data.body_xpos[env.cubeB_body_id]
         self.grasp_yaw = nearest_equivalent(yaw_of(R), self._eef_yaw(env), np.pi / 2)
+        ab = b_pos[:2] - a_pos[:2]
+        if np.linalg.norm(ab) < _NEAR:
+            # Of the two face pairs, take the one whose closing axis is most perpendicular to A->B
+            # (a finger along the line would land on cube B).
+            other = nearest_equivalent(self.grasp_yaw + np.pi / 2, self._eef_yaw(env), np.pi)
+            along = lambda y: abs(np.cos(y - np.arctan2(ab[1], ab[0])))  # noqa: E731
+            if along(other) < along(self.grasp_yaw):
+                self.grasp_yaw = other
         self.carry_z = env.table_offset[2] + 2 * _B_HALF + _A_HALF + 0.05 + self.style.lift
         self.drop_gap = float(self.rng.uniform(0.003, 0.008))
 

@@ -4,7 +4,7 @@ Scene: robosuite's 0.8 x 0.8 table, a fixed navy cabinet (``DrawerCabinetObject`
 coloured drawer slides out toward the table centre (world -y: its front faces the side, so the
 agent view sees it; qpos 0 closed, -travel fully open) and starts closed, and a green mug (free
 cylinder + handle) nearer the robot. Reset randomizes, like MimicGen's D0, the cabinet position
-(+-2 cm) and yaw (pi/2 +- 0.1 rad) and the mug position (+-4/5 cm) and yaw (full circle).
+(+-2 cm) and yaw (pi/2 +- 0.1 rad) and the mug position (+-3/5 cm) and yaw (full circle).
 
 Success (``_check_success``) = ``drawer_closed()`` (slide qpos > -1 cm), ``mug_upright()``
 (mug axis within 15 deg of world z) and ``mug_on_drawer_bottom()`` (a contact between a mug
@@ -42,11 +42,11 @@ class MugCleanup(TableTask, ManipulationEnv):
         use_object_obs=True,
         reward_scale=1.0,
         reward_shaping=False,
-        cabinet_x_range=(0.06, 0.10),
+        cabinet_x_range=(0.09, 0.13),
         cabinet_y_range=(0.16, 0.20),
         cabinet_yaw_range=(np.pi / 2 - 0.1, np.pi / 2 + 0.1),
-        mug_x_range=(-0.20, -0.12),
-        mug_y_range=(-0.16, -0.06),
+        mug_x_range=(-0.13, -0.07),
+        mug_y_range=(-0.21, -0.11),
         mug_yaw_range=(0.0, 2 * np.pi),
         horizon=500,
         **kwargs,

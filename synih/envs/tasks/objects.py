@@ -100,7 +100,7 @@ class CoffeeGeometry:
     hinge_z: float = 0.072
     lid_half: tuple = (0.045, 0.05, 0.005)  # extends from the hinge toward -y
     lid_open: float = 2 * np.pi / 3  # joint upper limit; the episode starts here
-    lid_damping: float = 0.004
+    lid_damping: float = 0.01
     lid_density: float = 600.0
     pod_radius: float = 0.02
     pod_half_height: float = 0.02
@@ -146,7 +146,7 @@ class CoffeeMachineObject(CompositeBodyObject):
         hinge = {
             "name": "lid_hinge", "type": "hinge", "axis": "-1 0 0", "pos": "0 0 0",
             "limited": "true", "range": array_to_string([0.0, g.lid_open]),
-            "damping": str(g.lid_damping), "armature": "0.0005",
+            "damping": str(g.lid_damping), "armature": "0.0005", "solreflimit": "0.005 1",
         }
         super().__init__(
             name=name,
@@ -191,12 +191,12 @@ class DrawerGeometry:
     local x within [-travel, 0]. The pull is a crossbar in front of the front panel held by two
     standoffs: a closed gripper dropped into the gap between them hooks the bar."""
 
-    housing_half: tuple = (0.10, 0.115, 0.0625)  # outer box: x depth, y width, z height (from 0)
+    housing_half: tuple = (0.10, 0.105, 0.0625)  # outer box: x depth, y width, z height (from 0)
     wall: float = 0.01
-    drawer_inner_half: tuple = (0.075, 0.085)  # free interior of the tray (x, y)
+    drawer_inner_half: tuple = (0.075, 0.08)  # free interior of the tray (x, y)
     drawer_bottom_z: float = 0.025  # top surface of the tray bottom
     drawer_wall_height: float = 0.045
-    panel_half_y: float = 0.11
+    panel_half_y: float = 0.10
     panel_top_z: float = 0.115
     travel: float = 0.16
     pull_gap: float = 0.045  # free x gap between the front panel and the crossbar
@@ -270,7 +270,7 @@ class DrawerCabinetObject(CompositeBodyObject):
             "name": "drawer_slide", "type": "slide", "axis": "1 0 0", "pos": "0 0 0",
             "limited": "true", "range": array_to_string([-g.travel, 0.0]),
             "damping": str(g.slide_damping), "frictionloss": str(g.slide_frictionloss),
-            "armature": "0.01",
+            "armature": "0.01", "solreflimit": "0.005 1",
         }
         super().__init__(
             name=name,

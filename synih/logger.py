@@ -1,0 +1,69 @@
+"""Experiment logging through TorchRL's loggers: W&B (offline by default), CSV, or none.
+
+The trainers take a plain ``logger(values: dict, step: int)`` callable; :class:`RunLogger` is
+that callable. Scalars go to ``log_metrics``; a uint8 HWC numpy array (an image grid) becomes a
+W&B image, or a PNG under the run directory for the CSV logger.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LOGGERS = ("wandb", "csv", "none")
+
+
+class RunLogger:
+    """One experiment run: ``name`` inside ``group`` (a sweep), tagged, with its config."""
+
+    def __init__(self, kind: str, run_dir: str | Path, name: str, *, project: str = "synih", group: str | None = None,
+                 tags: list[str] | None = None, config: dict | None = None, mode: str = "offline"):
+        if kind not in LOGGERS:
+            raise ValueError(f"logger={kind!r}: expected one of {LOGGERS}")
+        self.kind, self.run_dir, self._backend = kind, Path(run_dir), None
+        if kind == "wandb":
+            from torchrl.record.loggers import WandbLogger
+
+            self._backend = WandbLogger(name, offline=(mode == "offline"), save_dir=str(self.run_dir), project=project,
+                                        group=group, tags=tags, config=config, log_env_packages=False)
+        elif kind == "csv":
+            from torchrl.record.loggers import CSVLogger
+
+            self._backend = CSVLogger(name, log_dir=str(self.run_dir / "csv"))
+            if config:
+                self._backend.log_hparams(config)
+
+    def __call__(self, values: dict[str, Any], step: int) -> None:
+        if self._backend is None:
+            return
+        scalars = {k: float(v) for k, v in values.items() if np.isscalar(v) or getattr(v, "ndim", 1) == 0}
+        if scalars:
+            self._backend.log_metrics(scalars, step=step)
+        for k, v in values.items():
+            if isinstance(v, np.ndarray) and v.ndim == 3:
+                self.image(k, v, step)
+
+    def image(self, name: str, image: np.ndarray, step: int | None = None) -> None:
+        """Log a uint8 HWC image (W&B image, or a PNG beside the CSV files)."""
+        if self.kind == "wandb":
+            import wandb
+
+            self._backend.experiment.log({name: wandb.Image(image)}, step=step)
+        elif self.kind == "csv":
+            from PIL import Image
+
+            path = self.run_dir / "csv" / "images" / f"{name.replace('/', '_')}_{step or 0}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(image).save(path)
+
+    def table(self, name: str, columns: list[str], rows: list[list[Any]]) -> None:
+        if self.kind == "wandb":
+            import wandb
+
+            self._backend.experiment.log({name: wandb.Table(columns=columns, data=rows)})
+
+    def finish(self) -> None:
+        if self.kind == "wandb":
+            self._backend.experiment.finish()

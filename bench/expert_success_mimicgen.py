@@ -63,7 +63,7 @@ def main() -> None:
     if args.episodes < 1:
         parser.error(f"--episodes: expected >= 1, got {args.episodes}")
     rows = [run_task(t, args.episodes, args.seed) for t in args.tasks]
-    print(f"| task | successes/N | mean steps (successes) | s/episode | failed seeds |")
+    print("| task | successes/N | mean steps (successes) | s/episode | failed seeds |")
     print("|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['task']} | {r['successes']}/{r['n']} | {r['mean_steps']:.0f} | {r['s_per_episode']:.1f} | "

@@ -220,15 +220,20 @@ def stage_eval(cfg: DictConfig) -> Path:
 
 
 def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
-    """Held-out PSNR / SSIM of the synthesizer (and its two baselines) on the valid demos."""
+    """Held-out PSNR / SSIM of the synthesizer (whole frame and the pixels that vary across the
+    dataset) and of its two baselines (agent view resized, mean training in-hand image)."""
     from synih.modules.nvs import load_nvs
     from synih.nvs_eval import evaluate_nvs
 
     buffer, _ = _buffer(cfg)
     sampler = dict(_plain(cfg.nvs.sampler) or {})
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=sampler.get("num_steps"),
-                     guidance_scale=sampler.get("guidance_scale"), max_frames=int(cfg.eval.nvs_frames))
-    return {"psnr": m["psnr"], "ssim": m["ssim"], "baselines": m.get("baselines", {})}
+                     guidance_scale=sampler.get("guidance_scale"), sampler=sampler.get("name", "ddim"),
+                     max_frames=int(cfg.eval.nvs_frames), latency_steps=(), lpips=False)
+    nvs = m["metrics"]["nvs"]
+    return {"psnr": nvs["psnr"], "ssim": nvs["ssim"], "psnr_mask": nvs["psnr_mask"], "ssim_mask": nvs["ssim_mask"],
+            "baselines": {k: v for k, v in m["metrics"].items() if k != "nvs"}, "frames": m["frames"],
+            "num_steps": m["num_steps"]}
 
 
 class SynthesisFactory:

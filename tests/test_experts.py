@@ -83,9 +83,8 @@ def test_same_rng_seed_reproduces_different_rng_seed_varies():
     assert a.success and c.success
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("task", ["PickPlaceCan", "NutAssemblySquare", "Stack"])
-def test_task_expert_succeeds(task):
+def test_task_expert_succeeds(task):  # ~3-6 s each
     r = _episode(task, 0, 0)
     assert r.success, f"{task} seed 0 failed after {r.steps} steps"
     assert np.all(np.abs(r.actions) <= 1.0)

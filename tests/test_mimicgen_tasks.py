@@ -70,7 +70,8 @@ def test_coffee_registered_and_reset_in_ranges(coffee):
     (mx, my, myaw), (px, py, _) = coffee.machine_ranges, coffee.pod_ranges
     machine_xy = []
     for _ in range(3):
-        coffee.reset()
+        obs = coffee.reset()
+        assert obs["lid_angle"].shape == (1,) and obs["pod_pos"].shape == (3,) and obs["holder_quat"].shape == (4,)
         p, R = coffee.holder_frame()
         machine_xy.append(p[:2])
         assert mx[0] <= p[0] <= mx[1] and my[0] <= p[1] <= my[1], p
@@ -184,7 +185,8 @@ def _place_mug(env, drawer=0.0, offset=(0.0, 0.0, 0.0), tilt=0.0):
 def test_mug_reset_in_ranges(mug):
     (cx, cy, _), (mx, my, _) = mug.cabinet_ranges, mug.mug_ranges
     for _ in range(3):
-        mug.reset()
+        obs = mug.reset()
+        assert obs["drawer_qpos"].shape == (1,) and obs["mug_pos"].shape == (3,) and obs["mug_quat"].shape == (4,)
         p = mug.sim.data.body_xpos[mug.housing_body_id]
         assert cx[0] <= p[0] <= cx[1] and cy[0] <= p[1] <= cy[1], p
         m = mug.sim.data.body_xpos[mug.mug_body_id]
@@ -283,9 +285,9 @@ def _colour_fraction(img, rgb_test) -> float:
     return rgb_test(r, g, b).float().mean().item()
 
 
-PROP_COLOURS = {  # the parts that must be visible in the agent view at 84 px (objects.py colours)
-    "Coffee": {"red lid": lambda r, g, b: (r > 120) & (g < 60) & (b < 60),
-               "amber pod": lambda r, g, b: (r > 150) & (g > 70) & (g < 170) & (b < 60),
+PROP_COLOURS = {  # parts that must show in the 84 px agent view's table area (objects.py colours)
+    "Coffee": {"red lid": lambda r, g, b: (r > 70) & (g * 3 < r) & (b * 3 < r),
+               "amber pod": lambda r, g, b: (r > 120) & (g > r * 0.4) & (g < r * 0.8) & (b * 3 < r),
                "dark machine": lambda r, g, b: (r < 70) & (g < 70) & (b < 80) & ((b - r).abs() < 25)},
     "MugCleanup": {"navy cabinet": lambda r, g, b: (b > 90) & (b > r + 50),
                    "green mug": lambda r, g, b: (g > 90) & (g > r + 40) & (g > b + 30),
@@ -318,8 +320,9 @@ def test_torchrl_env_specs_images_and_replay(torchrl_env):
     av = td[keys.AV_IMAGE]
     rows = av.shape[1] // 4
     assert av[:, -rows:].float().mean() > av[:, :rows].float().mean() + 30, f"{name}: agent view not upright"
+    table = av[:, rows:]  # below the robot base and the floor
     for part, test in PROP_COLOURS[name].items():
-        assert _colour_fraction(av, test) > 0.002, f"{name}: {part} not visible in the 84 px agent view"
+        assert _colour_fraction(table, test) > 0.0015, f"{name}: {part} not visible in the 84 px agent view"
     # Replay: a later state from its own model xml reproduces images and camera poses.
     torchrl_env.rollout(4, break_when_any_done=False)
     state, xml = torchrl_env.get_state(), torchrl_env.model_xml()

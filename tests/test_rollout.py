@@ -82,3 +82,43 @@ def test_success_is_read_from_the_first_episode_only():
     td = TensorDict({"next": {"done": done, "terminated": term}}, batch_size=[3, 3])
     assert first_episode_success(td).tolist() == [True, False, False]
     assert bool(first_episode_success(td[0])) is True
+
+
+# --- training from a demo buffer ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lift_buffer(tmp_path_factory):
+    from synih.data import load_buffer
+    from synih.data.collect import collect_demos
+
+    path = tmp_path_factory.mktemp("data") / "lift" / "demos.hdf5"
+    collect_demos("Lift", path, num_demos=2, image_size=32, workers=0, horizon=80, val_ratio=0.5, progress=False)
+    return load_buffer(path)
+
+
+@pytest.mark.slow
+def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_buffer, tmp_path):
+    from synih.modules.policy import load_policy
+    from synih.training.policy_run import train_policy
+    from synih.training.policy_trainer import TrainerConfig
+
+    cfg = tiny_policy().config  # cameras are replaced by those of `views`
+    tcfg = TrainerConfig(num_steps=4, warmup_steps=1, checkpoint_every=2, val_every=2, log_every=1)
+    logs = []
+    out = train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", "av", logger=lambda s, step: logs.append(step), batch_size=4)
+    policy = load_policy(out)
+    assert out == tmp_path / "run" / "policy" and policy.config.cameras == (keys.AGENTVIEW,)
+    stats = lift_buffer.stats()
+    ends = policy.action_normalizer.unnormalize(torch.tensor([[-1.0] * 7, [1.0] * 7]))
+    span = stats["max"][keys.ACTION] - stats["min"][keys.ACTION]
+    moving = span > 1e-3  # a constant action dim (the gripper is only centered) has no range to match
+    assert torch.allclose(ends[0][moving], stats["min"][keys.ACTION][moving], atol=1e-5)
+    assert torch.allclose(ends[1][moving], stats["max"][keys.ACTION][moving], atol=1e-5)
+    assert logs and max(logs) == 4
+    logs.clear()
+    assert train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", "av", logger=lambda s, step: logs.append(step)) == out
+    assert logs == []  # finished run: resumed at step 4, nothing retrained
+    with pytest.raises(ValueError, match="image_size"):
+        bad = PolicyConfig(**{**cfg.to_dict(), "image_size": (48, 48)})
+        train_policy(lift_buffer, bad, tcfg, tmp_path / "bad", "av")

@@ -3,6 +3,7 @@
 collect:
   num_demos: 3
   workers: 1
+  val_ratio: 0.34     # demo_2 is held out
 env:
   image_size: 32
 policy:

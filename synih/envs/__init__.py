@@ -1,15 +1,19 @@
-"""robosuite tasks as TorchRL environments (the headless GL backend is chosen on import)."""
+"""robosuite tasks as TorchRL environments (the headless GL backend is chosen on import).
+
+The TorchRL env is imported lazily, so ``synih.envs.experts`` and ``synih.envs.tasks`` can be
+used with plain robosuite without importing torch.
+"""
 
 from synih.envs import render
 
 render.configure_gl_backend()  # must precede the first robosuite/mujoco import
 
-from synih.envs.robosuite_env import (  # noqa: E402
-    TASKS,
-    EnvConfig,
-    RobosuiteEnv,
-    env_factory,
-    make_env,
-)
-
 __all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "env_factory", "make_env"]
+
+
+def __getattr__(name):
+    if name in __all__:
+        from synih.envs import robosuite_env
+
+        return getattr(robosuite_env, name)
+    raise AttributeError(f"module 'synih.envs' has no attribute {name!r}")

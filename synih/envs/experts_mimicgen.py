@@ -18,8 +18,34 @@ from __future__ import annotations
 
 import numpy as np
 
-from synih.envs.experts.base import CLOSED, OPEN, Phase, Target, WaypointExpert, eef_pose, nearest_equivalent, yaw_of
+from synih.envs.experts.base import (
+    CLOSED,
+    OPEN,
+    Phase,
+    Target,
+    WaypointExpert,
+    eef_pose,
+    wrap,
+    yaw_of,
+)
 from synih.envs.experts.registry import register_expert
+
+
+_Q7_SOFT_LIMIT = 2.2  # rad; the Panda's last joint stops at +-2.9
+
+
+def _wrist_safe_yaw(env, yaw: float, period: float) -> float:
+    """The gripper yaw equivalent to ``yaw`` (mod ``period``) to turn to, keeping the Panda's
+    last joint off its limit: with the gripper pointing down, turning the yaw by d moves that
+    joint by about -d. The shortest turn is taken unless it would push the joint past
+    +-_Q7_SOFT_LIMIT; then the turn that keeps the joint nearer its centre is taken."""
+    current = yaw_of(eef_pose(env)[1])
+    q7 = float(env.robots[0]._joint_positions[-1])
+    n = max(1, int(round(2 * np.pi / period)))
+    turns = sorted((wrap(yaw + k * period - current) for k in range(n)), key=abs)
+    safe = [d for d in turns if abs(q7 - d) <= _Q7_SOFT_LIMIT]
+    best = safe[0] if safe else min(turns, key=lambda d: abs(q7 - d))
+    return current + best
 
 
 class _Latch:
@@ -60,7 +86,7 @@ class CoffeeExpert(WaypointExpert):
         self.latch = _Latch()
         _, _, m_yaw = _frame(env, env.holder_body_id)
         # The pod is round: grasp with the fingers closing along the machine's x axis.
-        self.yaw = nearest_equivalent(m_yaw, self._eef_yaw(env), np.pi)
+        self.yaw = _wrist_safe_yaw(env, m_yaw, np.pi)
         self.carry_z = g.holder_top_z + 2 * g.pod_half_height + 0.03 + self.style.lift  # pod bottom height
         # Pod bottom above the floor at release: the finger bodies reach ~1 cm below the grip site
         # and outside the ring's radius, so the pod is let go before they touch the ring top.
@@ -86,7 +112,8 @@ class CoffeeExpert(WaypointExpert):
     def _phases(self, env) -> list[Phase]:
         s, g, yaw = self.style, self.g, self.yaw
         grasp_dz = 0.012  # grasp high on the pod so it can go deep into the ring before release
-        push_y0 = g.hinge_y + 0.5 * 2 * g.lid_half[1] + 0.035  # behind the open lid's free edge
+        # Behind the open lid's free edge (which leans back over the column at lid_open).
+        push_y0 = g.hinge_y - np.cos(g.lid_open) * 2 * g.lid_half[1] + 0.035
         return [
             Phase("approach", lambda e: Target(self._pod(e) + [0, 0, s.hover], yaw, OPEN), pos_tol=0.02),
             Phase("descend", lambda e: Target(self._pod(e) + [0, 0, grasp_dz], yaw, OPEN), pos_tol=0.005),
@@ -122,15 +149,19 @@ class MugCleanupExpert(WaypointExpert):
         self.latch = _Latch()
         _, _, c_yaw = _frame(env, env.housing_body_id)
         # Closed fingers side by side along the cabinet's y axis fit the pull's gap.
-        self.pull_yaw = nearest_equivalent(c_yaw + np.pi / 2, self._eef_yaw(env), np.pi)
+        self.pull_yaw = _wrist_safe_yaw(env, c_yaw + np.pi / 2, np.pi)
         self.gap_x = g.panel_front_x - g.pull_gap / 2  # pull gap centre, drawer frame
         self.hook_z = g.pull_z - float(self.rng.uniform(0.0, 0.008))
-        self.open_x = self.gap_x - g.travel + float(self.rng.uniform(0.0, 0.01))  # cabinet frame
+        # Cabinet frame; the fingers sit ~1 cm in front of the gap centre, so this is past the limit.
+        self.open_x = self.gap_x - g.travel - float(self.rng.uniform(0.0, 0.005))
         self.close_x = self.gap_x + 0.022
         self.high_z = 2 * g.housing_half[2] + 0.09 + self.style.lift
         self.carry_z = g.panel_top_z + 0.03 + self.style.lift  # mug bottom, clear of the front panel
         self.place_z = g.drawer_bottom_z + float(self.rng.uniform(0.003, 0.01))
-        self.place_offset = self.rng.uniform(-0.01, 0.01, 2)
+        # Toward the tray's front: the handle (4.3 cm from the axis, pointing along the slide) then
+        # stays clear of the cabinet roof's edge while the mug goes down.
+        self.carry_yaw: float | None = None
+        self.place_offset = np.array([self.rng.uniform(-0.02, -0.01), self.rng.uniform(-0.015, 0.015)])
 
     # -- geometry -------------------------------------------------------------------------
     def _c(self, env, local) -> np.ndarray:
@@ -153,7 +184,7 @@ class MugCleanupExpert(WaypointExpert):
     def _mug_yaw(self, env) -> float:
         R = env.sim.data.body_xmat[env.mug_body_id].reshape(3, 3)
         # Fingers close perpendicular to the handle (the mug's local x).
-        return nearest_equivalent(yaw_of(R) + np.pi / 2, self._eef_yaw(env), np.pi)
+        return _wrist_safe_yaw(env, yaw_of(R) + np.pi / 2, np.pi)
 
     def _carry_mug(self, env, bottom_z: float) -> Target:
         """Gripper target putting the mug's bottom centre over the tray centre at height bottom_z,
@@ -161,9 +192,9 @@ class MugCleanupExpert(WaypointExpert):
         slide it would reach over the tray's end into the cabinet."""
         g = self.g
         goal = self._d(env, (g.drawer_center_x + self.place_offset[0], self.place_offset[1], bottom_z))
-        pos, R = eef_pose(env)
-        yaw = nearest_equivalent(self.pull_yaw, yaw_of(R), np.pi)
-        return Target(pos + goal - self._mug_bottom(env), yaw, CLOSED)
+        if self.carry_yaw is None:  # chosen once, when the carry starts
+            self.carry_yaw = _wrist_safe_yaw(env, self.pull_yaw, np.pi)
+        return Target(eef_pose(env)[0] + goal - self._mug_bottom(env), self.carry_yaw, CLOSED)
 
     def _high(self, env, key: str, grip: float) -> Target:
         return self.latch.up(env, key, self._c(env, (0, 0, self.high_z))[2], grip)
@@ -179,11 +210,11 @@ class MugCleanupExpert(WaypointExpert):
                 mug_yaw["yaw"] = self._mug_yaw(e)
             return Target(self._mug(e) + [0, 0, dz], mug_yaw["yaw"], grip)
 
-        grasp_dz = 0.012
+        grasp_dz = 0.02  # the palm (1.9 cm above the grip site) stays clear of the mug's top
         return [
             Phase("over_pull", over_pull, pos_tol=0.02),
             Phase("hook", hook, pos_tol=0.006),
-            Phase("pull", lambda e: Target(self._c(e, (self.open_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.018,
+            Phase("pull", lambda e: Target(self._c(e, (self.open_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.025,
                   max_steps=100),
             Phase("unhook", lambda e: self._high(e, "unhook", CLOSED), pos_tol=0.02, yaw_tol=np.pi),
             # Over the mug high enough to clear the open drawer's panel, then down to it.

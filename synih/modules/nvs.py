@@ -492,9 +492,9 @@ class NVSModule(TensorDictModuleBase):
             missing = [k for k, v in zip(self.in_keys, (img, pose, fov)) if v is None]
             raise KeyError(f"NVSModule: input tensordict lacks {missing}")
         lead = img.shape[:-3]
-        if img.dim() < 4 or tuple(pose.shape[:-2]) != tuple(lead):
+        if img.dim() < 3 or tuple(pose.shape[:-2]) != tuple(lead):
             raise ValueError(f"NVSModule: {k_img} {tuple(img.shape)} and {k_pose} {tuple(pose.shape)} must share "
-                             "leading dims ([..., 3, H, W] and [..., 4, 4])")
+                             "leading dims ([*B, 3, H, W] and [*B, 4, 4], B possibly empty)")
         n = math.prod(lead)
         dev = self.device
         out_dev = img.device

@@ -60,9 +60,9 @@ def train_policy(
     ``policy_cfg.cameras`` is replaced by them. Batches: ``buffer.policy_windows`` with
     ``action_horizon = n_action_steps``; the sampler is seeded by (``seed``, resume step), so a
     resumed run does not replay the batches it already saw. Validation: ``NUM_VAL_BATCHES``
-    fixed batches of the valid split, if there is one. ``batch_size`` is here because
-    ``TrainerConfig`` has none (the trainer consumes any iterable of batches). ``seed`` also seeds the weight init
-    (global torch RNG). Returns ``run_dir / "policy"`` (load with ``load_policy``).
+    fixed batches of the valid split, if there is one. ``batch_size`` is an argument because
+    ``TrainerConfig`` has none (the trainer consumes any iterable of batches). ``seed`` also
+    seeds the weight init (global torch RNG). Returns ``run_dir / "policy"`` (``load_policy``).
     """
     if batch_size < 1:
         raise ValueError(f"train_policy batch_size={batch_size}: expected >= 1")

@@ -138,7 +138,7 @@ class WaypointExpert:
 
     @property
     def done(self) -> bool:
-        """True once the last phase (the retreat) has been reached."""
+        """True once every phase (the retreat last) has ended; ``act`` then holds the pose."""
         return self.phase_index >= len(self.phases)
 
     @property

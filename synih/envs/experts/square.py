@@ -48,7 +48,8 @@ class SquareExpert(WaypointExpert):
         base_xy = env.sim.data.body_xpos[self._base_id][:2]
         nut_yaw, start = yaw_of(R), self._eef_yaw(env)
         g0 = nearest_equivalent(nut_yaw + np.pi / 2, start, np.pi)
-        best = None
+        # Fallback (never needed on the default placements): least rotation, ignore reach.
+        best = (np.inf, g0, wrap(yaw_of(peg_R) + nearest_equivalent(nut_yaw - yaw_of(peg_R), 0.0, np.pi / 2)))
         for g in (g0, g0 + np.pi if g0 < start else g0 - np.pi):
             for k in range(4):
                 goal = wrap(yaw_of(peg_R) + k * np.pi / 2)
@@ -57,7 +58,7 @@ class SquareExpert(WaypointExpert):
                     continue
                 eef_xy = peg_pos[:2] + (Rotation.from_euler("z", goal).as_matrix() @ _HANDLE)[:2]
                 cost = np.linalg.norm(eef_xy - base_xy) + _RAD_COST * (abs(g - start) + abs(final - g))
-                if best is None or cost < best[0]:
+                if cost < best[0]:
                     best = (cost, g, goal)
         return best[1], best[2]
 

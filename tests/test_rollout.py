@@ -97,7 +97,6 @@ def lift_buffer(tmp_path_factory):
     return load_buffer(path)
 
 
-@pytest.mark.slow
 def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_buffer, tmp_path):
     from synih.modules.policy import load_policy
     from synih.training.policy_run import train_policy
@@ -122,3 +121,31 @@ def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_
     with pytest.raises(ValueError, match="image_size"):
         bad = PolicyConfig(**{**cfg.to_dict(), "image_size": (48, 48)})
         train_policy(lift_buffer, bad, tcfg, tmp_path / "bad", "av")
+
+
+@pytest.mark.slow
+def test_parallel_trials_match_sequential_trials_exactly():
+    """workers > 1 (ParallelEnv, one seeded env per trial, one generator per row) = workers = 1."""
+    import dataclasses
+    import functools
+
+    from torchrl.envs import ParallelEnv
+
+    from synih.rollout import RowActors, seeded_env
+
+    policy, cfg, seeds = tiny_policy(), dataclasses.replace(env_config(), horizon=8), [4, 7]
+    env = make_eval_env(policy, make_env(cfg))
+    try:
+        actor = PolicyActor(policy)
+        sequential = [run_trial(env, actor, s, 0, queries=2) for s in seeds]
+    finally:
+        env.close()
+    penv = make_eval_env(policy, ParallelEnv(2, [functools.partial(seeded_env, cfg, s) for s in seeds], mp_start_method="spawn"))
+    try:
+        parallel = penv.rollout(2, RowActors(policy, [trial_seed(s, 0) for s in seeds]), break_when_any_done=False)
+    finally:
+        penv.close()
+    for i in range(2):
+        assert torch.equal(parallel[i][ACTION_CHUNK], sequential[i][ACTION_CHUNK])
+        assert torch.equal(parallel[i]["next", keys.AV_IMAGE], sequential[i]["next", keys.AV_IMAGE])
+    assert evaluate_policy(policy, env_config(), seeds=[0, 1, 2], max_steps=4, workers=2).shape == (3, 1)

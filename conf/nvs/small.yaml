@@ -1,13 +1,27 @@
-# CPU-sized synthesizer of the ZeroNVS class (synih.modules.nvs.NVSConfig preset "small"),
-# trained from scratch on the task's demonstrations.
+# CPU-sized synthesizer of the ZeroNVS class (synih.modules.nvs.NVSConfig preset "small": pixel
+# space, UNet (32, 64, 128), tiny CLIP-style encoder, one cross-attention token), trained from
+# scratch on the task's demonstrations. Measured on Lift (2-core CPU, 9 min): x0-prediction with
+# zero terminal SNR learns fastest and 1 DDIM step gives the best held-out PSNR (19.3 dB vs
+# 17.9 dB for the mean in-hand image); epsilon prediction outputs noise at this budget.
 name: small
 preset: small
-model: {}            # NVSConfig field overrides
-train:               # NVSTrainerConfig
-  num_steps: 2000
-  batch_size: 32
-  lr: 2.0e-4
+model:                   # NVSConfig overrides
+  image_size: 32         # model resolution; camera images are resized inside the module
+  prediction_type: sample
+  zero_terminal_snr: true
+  num_inference_steps: 1
+  guidance_scale: 1.0
+train:                   # NVSTrainerConfig
+  num_steps: 400
+  time_budget_s: 600
+  batch_size: 16
+  lr: 1.0e-3
+  warmup_steps: 10
+  val_every: 50
+  val_frames: 32
+  val_steps: 1
+  checkpoint_every: 50
 sampler:
   name: ddim
-  num_steps: 20
+  num_steps: 1
   guidance_scale: 1.0

@@ -21,10 +21,10 @@ policy:
     log_every: 5
 nvs:
   model:
-    image_size: 32
-    unet_channels: [16, 32]
+    image_size: 16
+    unet_channels: [32, 64]
     unet_attention: [false, true]
-    norm_num_groups: 8
+    unet_heads: 2
     clip_image_size: 16
     clip_patch_size: 8
     clip_width: 32
@@ -34,16 +34,15 @@ nvs:
     embed_dim: 32
   train:
     num_steps: 20
+    time_budget_s: null
     batch_size: 8
-    warmup_steps: 2
+    warmup_steps: 0
     checkpoint_every: 10
     val_every: 10
     log_every: 5
     val_frames: 8
     val_batch_size: 8
-    val_steps: 2
-  sampler:
-    num_steps: 2
+    val_steps: 1
 eval:
   num_seeds: 2
   repeats: 2

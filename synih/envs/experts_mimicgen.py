@@ -49,13 +49,21 @@ def _wrist_safe_yaw(env, yaw: float, period: float) -> float:
 
 
 class _Latch:
-    """Per-episode memory of the gripper's xy and yaw when a vertical move starts.
+    """Per-episode memory of choices made when a phase starts, so they do not flip mid-phase.
 
-    A lift whose xy target follows the held object (or the gripper itself) has no xy feedback:
-    the OSC drifts sideways while it lifts. Holding the xy where the move began corrects that."""
+    ``up``: the gripper's xy and yaw when a vertical move starts (a lift whose xy target follows
+    the held object, or the gripper itself, has no xy feedback: the OSC drifts sideways while it
+    lifts). ``yaw``: which of a symmetric target's equivalent yaws to turn to (decided once, from
+    the wrist's state when first asked)."""
 
     def __init__(self):
         self.saved: dict[str, tuple[np.ndarray, float]] = {}
+        self.yaws: dict[str, float] = {}
+
+    def yaw(self, env, key: str, yaw: float, period: float) -> float:
+        if key not in self.yaws:
+            self.yaws[key] = _wrist_safe_yaw(env, yaw, period)
+        return self.yaws[key]
 
     def up(self, env, key: str, z: float, grip: float) -> Target:
         """Target at world height z above the xy (and with the yaw) the gripper had when this
@@ -149,7 +157,7 @@ class MugCleanupExpert(WaypointExpert):
         self.latch = _Latch()
         _, _, c_yaw = _frame(env, env.housing_body_id)
         # Closed fingers side by side along the cabinet's y axis fit the pull's gap.
-        self.pull_yaw = _wrist_safe_yaw(env, c_yaw + np.pi / 2, np.pi)
+        self.pull_yaw = c_yaw + np.pi / 2  # mod pi
         self.gap_x = g.panel_front_x - g.pull_gap / 2  # pull gap centre, drawer frame
         self.hook_z = g.pull_z - float(self.rng.uniform(0.0, 0.008))
         # Cabinet frame; the fingers sit ~1 cm in front of the gap centre, so this is past the limit.
@@ -160,7 +168,6 @@ class MugCleanupExpert(WaypointExpert):
         self.place_z = g.drawer_bottom_z + float(self.rng.uniform(0.003, 0.01))
         # Toward the tray's front: the handle (4.3 cm from the axis, pointing along the slide) then
         # stays clear of the cabinet roof's edge while the mug goes down.
-        self.carry_yaw: float | None = None
         self.place_offset = np.array([self.rng.uniform(-0.02, -0.01), self.rng.uniform(-0.015, 0.015)])
 
     # -- geometry -------------------------------------------------------------------------
@@ -182,9 +189,10 @@ class MugCleanupExpert(WaypointExpert):
         return env.sim.data.body_xpos[env.mug_body_id] - self.g.mug_half_height * R[:, 2]
 
     def _mug_yaw(self, env) -> float:
+        """Grasp yaw, fixed when the approach starts: fingers close perpendicular to the handle
+        (the mug's local x)."""
         R = env.sim.data.body_xmat[env.mug_body_id].reshape(3, 3)
-        # Fingers close perpendicular to the handle (the mug's local x).
-        return _wrist_safe_yaw(env, yaw_of(R) + np.pi / 2, np.pi)
+        return self.latch.yaw(env, "mug", yaw_of(R) + np.pi / 2, np.pi)
 
     def _carry_mug(self, env, bottom_z: float) -> Target:
         """Gripper target putting the mug's bottom centre over the tray centre at height bottom_z,
@@ -192,29 +200,29 @@ class MugCleanupExpert(WaypointExpert):
         slide it would reach over the tray's end into the cabinet."""
         g = self.g
         goal = self._d(env, (g.drawer_center_x + self.place_offset[0], self.place_offset[1], bottom_z))
-        if self.carry_yaw is None:  # chosen once, when the carry starts
-            self.carry_yaw = _wrist_safe_yaw(env, self.pull_yaw, np.pi)
-        return Target(eef_pose(env)[0] + goal - self._mug_bottom(env), self.carry_yaw, CLOSED)
+        yaw = self.latch.yaw(env, "carry", self.pull_yaw, np.pi)
+        return Target(eef_pose(env)[0] + goal - self._mug_bottom(env), yaw, CLOSED)
 
     def _high(self, env, key: str, grip: float) -> Target:
         return self.latch.up(env, key, self._c(env, (0, 0, self.high_z))[2], grip)
 
     def _phases(self, env) -> list[Phase]:
-        s, g, py = self.style, self.g, self.pull_yaw
-        hook = lambda e: Target(self._d(e, (self.gap_x, 0, self.hook_z)), py, CLOSED)  # noqa: E731
-        over_pull = lambda e: Target(self._d(e, (self.gap_x, 0, self.high_z)), py, CLOSED)  # noqa: E731
-        mug_yaw = {}
+        s = self.style
+
+        def at_pull(e, key, x, z, frame):
+            """Target at (x, 0, z) of the drawer ("d") or cabinet ("c") frame, fingers across the
+            slide; ``key`` names the visit (first pull / final push) whose yaw is latched."""
+            point = (self._d if frame == "d" else self._c)(e, (x, 0, z))
+            return Target(point, self.latch.yaw(e, key, self.pull_yaw, np.pi), CLOSED)
 
         def mug_target(e, dz, grip):
-            if "yaw" not in mug_yaw:  # decided once, when the approach starts
-                mug_yaw["yaw"] = self._mug_yaw(e)
-            return Target(self._mug(e) + [0, 0, dz], mug_yaw["yaw"], grip)
+            return Target(self._mug(e) + [0, 0, dz], self._mug_yaw(e), grip)
 
         grasp_dz = 0.02  # the palm (1.9 cm above the grip site) stays clear of the mug's top
         return [
-            Phase("over_pull", over_pull, pos_tol=0.02),
-            Phase("hook", hook, pos_tol=0.006),
-            Phase("pull", lambda e: Target(self._c(e, (self.open_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.025,
+            Phase("over_pull", lambda e: at_pull(e, "open", self.gap_x, self.high_z, "d"), pos_tol=0.02),
+            Phase("hook", lambda e: at_pull(e, "open", self.gap_x, self.hook_z, "d"), pos_tol=0.006),
+            Phase("pull", lambda e: at_pull(e, "open", self.open_x, self.hook_z, "c"), pos_tol=0.025,
                   max_steps=100),
             Phase("unhook", lambda e: self._high(e, "unhook", CLOSED), pos_tol=0.02, yaw_tol=np.pi),
             # Over the mug high enough to clear the open drawer's panel, then down to it.
@@ -229,9 +237,9 @@ class MugCleanupExpert(WaypointExpert):
             Phase("lower", lambda e: self._carry_mug(e, self.place_z), pos_tol=0.005, yaw_tol=0.1, max_steps=30),
             Phase("release", lambda e: self._hold(e, OPEN), pos_tol=1.0, yaw_tol=np.pi, min_steps=15),
             Phase("rise", lambda e: self._high(e, "rise", OPEN), pos_tol=0.02, yaw_tol=np.pi),
-            Phase("over_pull_again", over_pull, pos_tol=0.015),
-            Phase("hook_again", hook, pos_tol=0.006),
-            Phase("push", lambda e: Target(self._c(e, (self.close_x, 0, self.hook_z)), py, CLOSED), pos_tol=0.01,
+            Phase("over_pull_again", lambda e: at_pull(e, "close", self.gap_x, self.high_z, "d"), pos_tol=0.015),
+            Phase("hook_again", lambda e: at_pull(e, "close", self.gap_x, self.hook_z, "d"), pos_tol=0.006),
+            Phase("push", lambda e: at_pull(e, "close", self.close_x, self.hook_z, "c"), pos_tol=0.01,
                   max_steps=100),
             Phase("retreat", lambda e: self._high(e, "retreat", CLOSED), pos_tol=0.02, yaw_tol=np.pi),
         ]

@@ -19,7 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-import synih.envs.experts_mimicgen  # noqa: E402,F401  (registers the Coffee / MugCleanup experts)
+import synih.envs.experts  # noqa: E402,F401  (registers every expert)
 import synih.envs.tasks  # noqa: E402,F401  (registers the Coffee / MugCleanup envs)
 import robosuite  # noqa: E402
 from robosuite.controllers import load_composite_controller_config  # noqa: E402

@@ -71,7 +71,7 @@ def test_coffee_registered_and_reset_in_ranges(coffee):
     machine_xy = []
     for _ in range(3):
         obs = coffee.reset()
-        assert obs["lid_angle"].shape == (1,) and obs["pod_pos"].shape == (3,) and obs["holder_quat"].shape == (4,)
+        assert np.shape(obs["lid_angle"]) == () and obs["pod_pos"].shape == (3,) and obs["holder_quat"].shape == (4,)
         p, R = coffee.holder_frame()
         machine_xy.append(p[:2])
         assert mx[0] <= p[0] <= mx[1] and my[0] <= p[1] <= my[1], p
@@ -186,7 +186,7 @@ def test_mug_reset_in_ranges(mug):
     (cx, cy, _), (mx, my, _) = mug.cabinet_ranges, mug.mug_ranges
     for _ in range(3):
         obs = mug.reset()
-        assert obs["drawer_qpos"].shape == (1,) and obs["mug_pos"].shape == (3,) and obs["mug_quat"].shape == (4,)
+        assert np.shape(obs["drawer_qpos"]) == () and obs["mug_pos"].shape == (3,) and obs["mug_quat"].shape == (4,)
         p = mug.sim.data.body_xpos[mug.housing_body_id]
         assert cx[0] <= p[0] <= cx[1] and cy[0] <= p[1] <= cy[1], p
         m = mug.sim.data.body_xpos[mug.mug_body_id]
@@ -339,7 +339,7 @@ def test_torchrl_env_specs_images_and_replay(torchrl_env):
 # -------------------------------------------------------------------------------- the experts
 @pytest.mark.parametrize("name,seed", [("Coffee", 0), ("MugCleanup", 0)])
 def test_expert_solves_task(name, seed):
-    import synih.envs.experts_mimicgen  # noqa: F401  (registers the experts)
+    import synih.envs.experts  # noqa: F401  (registers the experts)
     from synih.envs.experts import make_expert, run_expert_episode
 
     env = _make(name, seed=seed)

@@ -99,7 +99,7 @@ class TableTask:
         return out
 
     def _joint_observable(self, name: str, joint: str) -> Observable:
-        """Scalar (1,) observable of a 1-dof joint's qpos."""
+        """Scalar observable of a 1-dof joint's qpos (robosuite hands it out with shape ())."""
 
         @sensor(modality="object")
         def fn(obs_cache):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import uuid
 from pathlib import Path
@@ -141,3 +142,20 @@ def load_extra_state(directory: str | os.PathLike) -> dict[str, Any] | None:
     except Exception as e:
         raise ValueError(f"checkpoint {directory}: extra state unreadable ({type(e).__name__}: {e})") from None
     return _unflatten(structure, tensors)
+
+
+STEP_DIR_RE = re.compile(r"^step_(\d{8})$")  # resumable training checkpoints: <root>/step_00001234/
+
+
+def step_dir(root: str | os.PathLike, step: int) -> Path:
+    """Directory of the resumable checkpoint of ``step`` under ``root``."""
+    return Path(root) / f"step_{step:08d}"
+
+
+def step_checkpoints(root: str | os.PathLike) -> list[Path]:
+    """Complete step checkpoints under ``root`` (those with a config.json), oldest first."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    return sorted((p for p in root.iterdir() if STEP_DIR_RE.match(p.name) and (p / "config.json").is_file()),
+                  key=lambda p: p.name)

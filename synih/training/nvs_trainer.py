@@ -35,10 +35,10 @@ from torchmetrics.functional.image import peak_signal_noise_ratio, structural_si
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
-from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint
+from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.lora import prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, save_nvs
-from synih.training.policy_trainer import CKPT_RE, Logger
+from synih.training.policy_trainer import Logger
 
 FOVY_AV = keys.fovy_key(keys.AGENTVIEW)
 
@@ -240,14 +240,11 @@ class NVSTrainer:
 
     def checkpoints(self) -> list[Path]:
         """Complete step checkpoints, oldest first."""
-        if not self.checkpoint_root.is_dir():
-            return []
-        found = [p for p in self.checkpoint_root.iterdir() if CKPT_RE.match(p.name) and (p / "config.json").is_file()]
-        return sorted(found, key=lambda p: p.name)
+        return step_checkpoints(self.checkpoint_root)
 
     def save(self) -> Path:
         """Write a resumable checkpoint of the current step (trainable weights + training state)."""
-        path = self.checkpoint_root / f"step_{self.step:08d}"
+        path = step_dir(self.checkpoint_root, self.step)
         state = {n: p.detach() for n, p in self.trainable.items()}
         if self.cfg.finetune == "full":
             state = self.model.state_dict()

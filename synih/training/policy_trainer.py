@@ -19,7 +19,6 @@ DistributedDataParallel, and only rank 0 logs and writes checkpoints. Every rank
 from __future__ import annotations
 
 import copy
-import re
 import shutil
 import time
 from contextlib import contextmanager
@@ -33,11 +32,10 @@ from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from tensordict import TensorDictBase
 
-from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint
+from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 
 Logger = Callable[[dict[str, float], int], None]
-CKPT_RE = re.compile(r"^step_(\d{8})$")
 
 
 @dataclass
@@ -115,14 +113,11 @@ class PolicyTrainer:
 
     def checkpoints(self) -> list[Path]:
         """Complete step checkpoints, oldest first."""
-        if not self.checkpoint_root.is_dir():
-            return []
-        found = [p for p in self.checkpoint_root.iterdir() if CKPT_RE.match(p.name) and (p / "config.json").is_file()]
-        return sorted(found, key=lambda p: p.name)
+        return step_checkpoints(self.checkpoint_root)
 
     def save(self) -> Path:
         """Write a resumable checkpoint for the current step and the EMA policy for evaluation (rank 0)."""
-        path = self.checkpoint_root / f"step_{self.step:08d}"
+        path = step_dir(self.checkpoint_root, self.step)
         if self.rank != 0:
             dist.barrier()
             return path

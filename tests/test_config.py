@@ -20,9 +20,10 @@ def _compose(*overrides):
 @pytest.mark.parametrize("task", sorted(TASKS))
 @pytest.mark.parametrize("views", ["av", "av_gtih", "av_synih"])
 def test_every_task_and_view_composes(task, views):
-    cfg = _compose(f"task={task}", f"views={views}")
+    cfg = _compose(f"task={task}", f"views={views}", "profile=paper")
     assert cfg.task.name == task and cfg.views.name == views
     assert cfg.task.horizon == TASKS[task] and cfg.task.pred_horizon == PRED[task]
+    assert _compose(f"task={task}").task.pred_horizon == 16  # the CPU profile shortens the chunk
     assert ("robot0_eye_in_hand" in cfg.views.render_cameras) == (views == "av_gtih")
     assert ("robot0_eye_in_hand" in cfg.views.policy_cameras) == (views != "av")
 

@@ -1,4 +1,4 @@
-# W&B offline by default: runs land in ./wandb and `wandb sync wandb/offline-run-*` uploads them.
+# W&B offline by default: runs land in each artifact folder; `wandb sync data/artifacts/*/*/wandb/offline-run-*` uploads them.
 name: wandb
 mode: offline
 project: synih

@@ -1,7 +1,7 @@
 """Experiment logging through TorchRL's loggers: W&B (offline by default), CSV, or none.
 
 The trainers take a plain ``logger(values: dict, step: int)`` callable; :class:`RunLogger` is
-that callable. Scalars go to ``log_metrics``; a uint8 HWC numpy array (an image grid) becomes a
+that callable, and with ``total_steps`` it also drives a tqdm progress bar (step, latest losses). Scalars go to ``log_metrics``; a uint8 HWC numpy array (an image grid) becomes a
 W&B image, or a PNG under the run directory for the CSV logger.
 """
 
@@ -19,10 +19,16 @@ class RunLogger:
     """One experiment run: ``name`` inside ``group`` (a sweep), tagged, with its config."""
 
     def __init__(self, kind: str, run_dir: str | Path, name: str, *, project: str = "synih", group: str | None = None,
-                 tags: list[str] | None = None, config: dict | None = None, mode: str = "offline"):
+                 tags: list[str] | None = None, config: dict | None = None, mode: str = "offline",
+                 total_steps: int | None = None):
         if kind not in LOGGERS:
             raise ValueError(f"logger={kind!r}: expected one of {LOGGERS}")
         self.kind, self.run_dir, self._backend = kind, Path(run_dir), None
+        self.bar = None
+        if total_steps:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=int(total_steps), desc=name, unit="step", dynamic_ncols=True)
         if kind == "wandb":
             from torchrl.record.loggers import WandbLogger
 
@@ -36,9 +42,12 @@ class RunLogger:
                 self._backend.log_hparams(config)
 
     def __call__(self, values: dict[str, Any], step: int) -> None:
+        scalars = {k: float(v) for k, v in values.items() if np.isscalar(v) or getattr(v, "ndim", 1) == 0}
+        if self.bar is not None:
+            self.bar.update(max(int(step) - self.bar.n, 0))
+            self.bar.set_postfix({k.split("/")[-1]: f"{v:.4g}" for k, v in scalars.items() if "loss" in k or "psnr" in k})
         if self._backend is None:
             return
-        scalars = {k: float(v) for k, v in values.items() if np.isscalar(v) or getattr(v, "ndim", 1) == 0}
         if scalars:
             self._backend.log_metrics(scalars, step=step)
         for k, v in values.items():
@@ -65,5 +74,7 @@ class RunLogger:
             self._backend.experiment.log({name: wandb.Table(columns=columns, data=rows)})
 
     def finish(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
         if self.kind == "wandb":
             self._backend.experiment.finish()

@@ -82,13 +82,13 @@ def _buffer(cfg: DictConfig):
     return load_buffer(path), fingerprint(path)
 
 
-def _logger(cfg: DictConfig, run_dir: Path, name: str):
+def _logger(cfg: DictConfig, run_dir: Path, name: str, total_steps: int | None = None):
     from synih.logger import RunLogger
 
     tags = [cfg.task.name, cfg.views.name, cfg.backbone.name, cfg.nvs.name]
     return RunLogger(cfg.logger.name, run_dir, name, project=cfg.logger.get("project", "synih"),
                      group=cfg.logger.get("group"), tags=tags, mode=cfg.logger.get("mode", "offline"),
-                     config=_plain(cfg))
+                     config=_plain(cfg), total_steps=total_steps)
 
 
 # --------------------------------------------------------------------------------- nvs
@@ -114,7 +114,7 @@ def stage_nvs(cfg: DictConfig) -> Path:
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
 
     def build(d: Path):
-        logger = _logger(cfg, d, f"nvs-{cfg.task.name}-{cfg.nvs.name}")
+        logger = _logger(cfg, d, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps)
         t0 = time.time()
         try:
             train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger, base_dir=base)
@@ -161,7 +161,7 @@ def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
     trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
 
     def build(d: Path):
-        logger = _logger(cfg, d, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}")
+        logger = _logger(cfg, d, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}", trainer_cfg.num_steps)
         t0 = time.time()
         try:
             train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,

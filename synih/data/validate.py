@@ -133,6 +133,8 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
         raise dataset_error(path, "data", "no demo_N groups")
     fields = schema.ALL_FIELDS if require_rendered else tuple(x for x in schema.ALL_FIELDS if x not in schema.RENDERED_FIELDS)
     image_hw, num_samples, dims = {}, {}, {}
+    # Real-robot recordings (synih.data.import_bag) have no simulator scene to replay.
+    simulated = env_args.get("env_kwargs", {}).get("source") != "rosbag"
     for name in demos:
         grp = data[name]
         n = grp.attrs.get("num_samples")
@@ -140,7 +142,7 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
             raise dataset_error(path, f"{name}.attrs['num_samples']", f"{n!r}, expected a positive integer")
         n = int(n)
         mf = grp.attrs.get("model_file")
-        if not isinstance(mf, str) or "<mujoco" not in mf:
+        if simulated and (not isinstance(mf, str) or "<mujoco" not in mf):
             raise dataset_error(path, f"{name}.attrs['model_file']", "missing or not an MJCF xml string")
         for field in fields:
             where = f"{name}/{field.name}"

@@ -1,0 +1,125 @@
+"""Real-robot camera calibration: load the two measured transforms and check them by reprojection.
+
+The calibration file (YAML or JSON, chosen by suffix; ``.yml``/``.yaml`` or ``.json``) holds
+
+    T_gripper_ih:  hand-eye calibration, the in-hand (wrist) camera in the gripper frame
+    T_av_ih_t0:    the in-hand camera in the agent-view camera frame at the first imported frame
+
+each either as a 4x4 matrix (list of 4 rows) or as ``{position: [x, y, z], quaternion: [x, y, z, w]}``.
+Camera frames use OpenCV axes (x right, y down, z forward), like every pose in our files.
+:func:`synih.geometry.calibrate_world_to_av` turns them into T_W->AV (see :mod:`synih.data.import_bag`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from synih.geometry import check_se3, invert_se3, make_se3, quat_xyzw_to_matrix
+
+CALIB_KEYS = ("T_gripper_ih", "T_av_ih_t0")
+QUAT_NORM_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The two measured transforms, float64 [4, 4] SE(3), validated."""
+
+    T_gripper_ih: np.ndarray
+    T_av_ih_t0: np.ndarray
+
+    def __post_init__(self):
+        for k in CALIB_KEYS:
+            check_se3(np.asarray(getattr(self, k), dtype=np.float64), k)
+
+
+def _err(path, key: str, problem: str) -> ValueError:
+    return ValueError(" ".join(f"{path}: {key}: {problem}".split()))
+
+
+def _numbers(value, path, key: str, n: int) -> np.ndarray:
+    try:
+        x = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _err(path, key, f"expected {n} numbers, got {value!r}")
+    if x.shape != (n,):
+        raise _err(path, key, f"expected {n} numbers, got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise _err(path, key, "expected finite numbers, found NaN/inf")
+    return x
+
+
+def transform_from_value(value, path, key: str) -> np.ndarray:
+    """A 4x4 matrix or ``{position [3], quaternion xyzw [4]}`` -> validated float64 [4, 4]."""
+    if isinstance(value, dict):
+        missing = [k for k in ("position", "quaternion") if k not in value]
+        if missing:
+            raise _err(path, key, f"missing {missing[0]!r} (expected a 4x4 matrix or position [3] + quaternion xyzw [4])")
+        t = _numbers(value["position"], path, f"{key}.position", 3)
+        q = _numbers(value["quaternion"], path, f"{key}.quaternion", 4)
+        if abs(np.linalg.norm(q) - 1.0) > QUAT_NORM_TOL:
+            raise _err(path, f"{key}.quaternion", f"norm {np.linalg.norm(q):.4f}, expected a unit quaternion (x, y, z, w)")
+        T = make_se3(quat_xyzw_to_matrix(q), t)
+    else:
+        try:
+            T = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _err(path, key, f"expected a 4x4 matrix or position + quaternion, got {value!r}")
+        if T.shape != (4, 4):
+            raise _err(path, key, f"expected a 4x4 matrix (or position + quaternion), got shape {T.shape}")
+    try:
+        check_se3(T, key)
+    except ValueError as e:
+        raise _err(path, "", str(e))
+    return T
+
+
+def load_calibration(path) -> Calibration:
+    """Read and validate a calibration file; any problem is a one-line ValueError naming file and key."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise _err(path, "file", f"cannot be read ({e.strerror or type(e).__name__})")
+    try:
+        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (ValueError, yaml.YAMLError) as e:
+        raise _err(path, "file", f"not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'} ({str(e).splitlines()[0]})")
+    if not isinstance(data, dict):
+        raise _err(path, "file", f"expected a mapping with keys {list(CALIB_KEYS)}, got {type(data).__name__}")
+    for k in CALIB_KEYS:
+        if k not in data:
+            raise _err(path, k, f"missing (expected keys {list(CALIB_KEYS)})")
+    return Calibration(**{k: transform_from_value(data[k], path, k) for k in CALIB_KEYS})
+
+
+def project(point_w, K, T_w_cam) -> np.ndarray:
+    """Pixel (u, v) [..., 2] of world points [..., 3] in a pinhole camera K [3, 3] with
+    camera-to-world pose T_w_cam [4, 4] (OpenCV axes). ValueError for points behind the camera."""
+    p = np.asarray(point_w, dtype=np.float64)
+    T_cam_w = invert_se3(np.asarray(T_w_cam, dtype=np.float64))
+    pc = p @ T_cam_w[:3, :3].T + T_cam_w[:3, 3]
+    if (pc[..., 2] <= 0).any():
+        raise ValueError(f"project: point {p.tolist()} is behind the camera (z = {pc[..., 2].min():.4f} <= 0)")
+    uvw = pc @ np.asarray(K, dtype=np.float64).T
+    return uvw[..., :2] / uvw[..., 2:3]
+
+
+def reprojection_error(point_w, K_av, T_w_av, K_ih, T_w_ih, uv_av, uv_ih) -> dict:
+    """Calibration check on a 3-D point seen in both cameras (e.g. a marker whose position in the
+    robot frame is known): project ``point_w`` [3] (or [N, 3]) into each camera and compare with the
+    observed pixels ``uv_av`` / ``uv_ih`` [2] (or [N, 2]).
+
+    Returns {"av_px", "ih_px", "max_px"}: the mean pixel distances per camera and the worst single one.
+    ~0 for a consistent calibration; grows with an error in T_W->AV or T_gripper->IH.
+    """
+    e_av = np.linalg.norm(project(point_w, K_av, T_w_av) - np.asarray(uv_av, dtype=np.float64), axis=-1)
+    e_ih = np.linalg.norm(project(point_w, K_ih, T_w_ih) - np.asarray(uv_ih, dtype=np.float64), axis=-1)
+    return {"av_px": float(np.mean(e_av)), "ih_px": float(np.mean(e_ih)), "max_px": float(max(e_av.max(), e_ih.max()))}
+
+
+__all__ = ["CALIB_KEYS", "Calibration", "load_calibration", "project", "reprojection_error", "transform_from_value"]

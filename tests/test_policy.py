@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -390,7 +391,10 @@ def _ddp_worker(rank: int, world: int, tmp: str) -> None:
     dist.all_gather(gathered, flat)
     result = {"same": all(torch.equal(gathered[0], g) for g in gathered), "step": trainer.step}
     Path(f"{tmp}/rank{rank}.json").write_text(json.dumps(result))
-    dist.destroy_process_group()
+    dist.barrier()
+    # Leave without tearing down gloo: its teardown at interpreter exit can hang a rank (seen on
+    # this 2-core machine); both ranks are past the barrier, so nothing is lost.
+    os._exit(0)
 
 
 @pytest.mark.slow  # two spawned processes importing torch: ~45 s on the shared 2-core machine

@@ -244,6 +244,51 @@ def test_adam_steps_lower_the_loss_on_a_fixed_batch(prediction_type, gamma):
     assert losses[-1] < 0.7 * losses[0], losses
 
 
+def test_regression_objective_trains_and_samples_in_one_deterministic_pass():
+    """nvs=regression: the L1 loss on the one-pass output falls on a fixed batch; sampling ignores
+    noise, steps and guidance, and equals the UNet's output on a zero noisy latent at t = 0."""
+    model = _tiny(latent="pixel", image_size=16, unet_channels=(32, 64), unet_attention=(False, True),
+                  objective="regression", cond_drop_prob=0.0, zero_terminal_snr=False, prediction_type="epsilon",
+                  train_image_encoder=True).train()
+    av, ih, T, fovy = _batch(4, (24, 24))
+    with torch.no_grad():
+        target = model._to_model_images(ih, "ih")
+        cond = model.encode_condition(av, T, fovy)
+        expected = F.l1_loss(model.denoise(torch.zeros_like(target), torch.zeros(4, dtype=torch.long), cond), target)
+    torch.testing.assert_close(model.training_loss(av, ih, T, fovy), expected)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    losses = []
+    for _ in range(6):
+        loss = model.training_loss(av, ih, T, fovy)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0], losses
+    model.eval()
+    a = model.sample(av, T, fovy, generator=torch.Generator().manual_seed(1))
+    b = model.sample(av, T, fovy, num_steps=50, guidance_scale=3.0, generator=torch.Generator().manual_seed(2))
+    assert a.dtype == torch.uint8 and a.shape == (4, 3, 24, 24) and torch.equal(a, b)
+
+
+@pytest.mark.parametrize("condition", ["pose_only", "image_only"])
+def test_condition_ablations_remove_exactly_one_input(condition):
+    """pose_only: the condition does not depend on the agent view (blanked); image_only: not on
+    the pose (zeroed); each still depends on the other input."""
+    model = _tiny(condition=condition).eval()
+    torch.nn.init.normal_(model.cc_projection.weight)  # ZeroNVS's init ignores the pose until trained
+    av, _, T, fovy = _batch(2)
+    av2, _, T2, _ = _batch(2, seed=1)
+    with torch.no_grad():
+        base = model.encode_condition(av, T, fovy)
+        other_image = model.encode_condition(av2, T, fovy)
+        other_pose = model.encode_condition(av, T2, fovy)
+    same, differs = (other_image, other_pose) if condition == "pose_only" else (other_pose, other_image)
+    torch.testing.assert_close(same.token, base.token)
+    torch.testing.assert_close(same.concat, base.concat)
+    assert not torch.allclose(differs.token, base.token)
+
+
 def test_guidance_one_equals_conditional_and_uncond_branch_is_zeroed():
     model = _tiny().eval()
     av, _, T, fovy = _batch()

@@ -7,6 +7,12 @@ The latent is an ``AutoencoderKL`` latent (ZeroNVS) or, in the pixel-space varia
 itself in [-1, 1]. Classifier-free guidance uses ZeroNVS's unconditional branch (token and
 c_concat zeroed). One class, sized by ``NVSConfig``; ``NVSConfig.preset("zeronvs")`` is the paper.
 
+``objective="regression"`` is the deterministic baseline of the same network: the noisy-latent
+input is zeros, the timestep fixed at 0, and the UNet is trained with an L1 loss to output the
+in-hand latent in one pass (no sampler, no guidance). ``condition`` ablates the inputs:
+``pose_only`` blanks the agent view (zeros in [-1, 1]) before the image encoder and c_concat,
+``image_only`` zeroes the pose encoding — in training and sampling alike.
+
 Tensor conventions at the boundary (``NVSModel.training_loss`` / ``sample`` / ``NVSModule``):
 images uint8 [B, 3, H, W] at camera resolution (resized to the model's resolution inside),
 T_av_ih float [B, 4, 4] camera-to-camera pose in OpenCV axes (synih.keys.T_AV_IH), fovy [B] or
@@ -34,6 +40,9 @@ from synih.modules.image_encoder import CLIPImageEncoder
 
 POSE_DIM = 19  # ZeroNVS "7dof_quantile_scale": 16 pose entries + fov, sin fov, cos fov
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+OBJECTIVES = ("diffusion", "regression")
+CONDITIONS = ("full", "pose_only", "image_only")
+REGRESSION_LOSSES = ("l1", "mse")
 SAMPLERS = {"ddim": DDIMScheduler, "dpm": DPMSolverMultistepScheduler}
 # OpenCV <-> OpenGL camera axes (x right; y down/up; z forward/backward).
 _CV_GL = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0]))
@@ -75,6 +84,10 @@ class NVSConfig:
     train_image_encoder: bool = True  # ZeroNVS keeps CLIP frozen
     # pose
     pose_scale: float = 0.7  # ZeroNVS's precomputed_scale at inference
+    # what the model learns and from which inputs
+    objective: Literal["diffusion", "regression"] = "diffusion"
+    regression_loss: Literal["l1", "mse"] = "l1"
+    condition: Literal["full", "pose_only", "image_only"] = "full"
     # diffusion objective and schedule
     num_train_timesteps: int = 1000
     beta_start: float = 0.00085
@@ -109,6 +122,12 @@ class NVSConfig:
             bad(f"unet_attention has {len(self.unet_attention)} entries, unet_channels {len(self.unet_channels)}")
         if any(c % self.norm_num_groups or c % self.unet_heads for c in self.unet_channels):
             bad(f"unet_channels {self.unet_channels} must be multiples of norm_num_groups and unet_heads")
+        if self.objective not in OBJECTIVES:
+            bad(f"objective={self.objective!r}, expected one of {OBJECTIVES}")
+        if self.regression_loss not in REGRESSION_LOSSES:
+            bad(f"regression_loss={self.regression_loss!r}, expected one of {REGRESSION_LOSSES}")
+        if self.condition not in CONDITIONS:
+            bad(f"condition={self.condition!r}, expected one of {CONDITIONS}")
         if self.prediction_type not in PREDICTION_TYPES:
             bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
@@ -305,8 +324,12 @@ class NVSModel(nn.Module):
         """Token [B, 1, D] and c_concat [B, C, h, w]; ``drop_*`` [B] bool zero them per sample."""
         x = self._to_model_images(av_image, "av_image")
         fovy = _check_pose(T_av_ih, fovy, x.shape[0])
+        if self.config.condition == "pose_only":
+            x = torch.zeros_like(x)
         emb = self.image_encoder(x)
         pose = self.pose_encoding(T_av_ih, fovy).to(emb.dtype)
+        if self.config.condition == "image_only":
+            pose = torch.zeros_like(pose)
         if drop_embedding is not None and self.config.drop_target == "image_embedding":
             emb = torch.where(drop_embedding[:, None], torch.zeros_like(emb), emb)
         token = self.cc_projection(torch.cat([emb, pose], dim=-1))[:, None, :]
@@ -326,6 +349,10 @@ class NVSModel(nn.Module):
         t = torch.as_tensor(t, device=x_t.device).expand(x_t.shape[0])
         return self.unet(torch.cat([x_t, cond.concat], dim=1), t, encoder_hidden_states=cond.token).sample
 
+    def regress(self, cond: Condition) -> torch.Tensor:
+        """The regression objective's one pass: the in-hand latent [B, C, h, w] from the condition."""
+        return self.denoise(torch.zeros_like(cond.concat), 0, cond)
+
     def predict(self, x_t, t, cond: Condition, guidance_scale: float = 1.0, skip_uncond_at_one: bool = True):
         """Classifier-free guided prediction: uncond + s * (cond - uncond), both in one UNet batch."""
         if guidance_scale == 1.0 and skip_uncond_at_one:
@@ -336,6 +363,23 @@ class NVSModel(nn.Module):
         t2 = torch.cat([t, t]) if t.dim() else t
         out_c, out_u = self.denoise(torch.cat([x_t, x_t]), t2, both).chunk(2)
         return out_u + guidance_scale * (out_c - out_u)
+
+    @staticmethod
+    def guided_steps(guidance_steps: int | float | None, num_steps: int) -> int:
+        """How many of the first sampling steps get CFG: None -> all; int k -> min(k, num_steps);
+        float f in [0, 1] -> ceil(f * num_steps). The rest run the conditional branch alone
+        (guidance matters most early, at high noise, where the layout is decided)."""
+        if guidance_steps is None:
+            return num_steps
+        if isinstance(guidance_steps, bool) or not isinstance(guidance_steps, (int, float)):
+            raise TypeError(f"guidance_steps={guidance_steps!r}: expected None, an int >= 0 or a float in [0, 1]")
+        if isinstance(guidance_steps, float):
+            if not 0.0 <= guidance_steps <= 1.0:
+                raise ValueError(f"guidance_steps={guidance_steps}: a fraction must be in [0, 1]")
+            return min(num_steps, math.ceil(guidance_steps * num_steps - 1e-9))
+        if guidance_steps < 0:
+            raise ValueError(f"guidance_steps={guidance_steps}: expected >= 0")
+        return min(num_steps, guidance_steps)
 
     def snr(self, t: torch.Tensor) -> torch.Tensor:
         """Signal-to-noise ratio alpha_bar / (1 - alpha_bar) at integer timesteps t [B]."""
@@ -368,6 +412,10 @@ class NVSModel(nn.Module):
         cond = self.encode_condition(av_image, T_av_ih, fovy, drop_embedding=r < 2 * p,
                                      drop_concat=(r >= p) & (r < 3 * p))
         x0 = self.encode_latent(self._to_model_images(ih_image, "ih_image"), "sample", generator).detach()
+        if cfg.objective == "regression":
+            out = self.regress(cond).float()
+            loss = F.l1_loss if cfg.regression_loss == "l1" else F.mse_loss
+            return loss(out, x0.float())
         noise = _randn(x0.shape, generator, x0)
         t = torch.randint(0, cfg.num_train_timesteps, (b,), generator=generator, device=dev)
         x_t = self.scheduler.add_noise(x0, noise, t)
@@ -404,11 +452,16 @@ class NVSModel(nn.Module):
         sampler: str = "ddim",
         eta: float | None = None,
         out_hw: tuple[int, int] | None = None,
+        guidance_steps: int | float | None = None,
     ) -> torch.Tensor:
         """Synthesize the in-hand view: uint8 [B, 3, H_out, W_out] (default: the input's H, W).
 
+        ``guidance_steps``: the guidance interval (``guided_steps``): CFG on the first k steps
+        only, one UNet call on the others.
+
         ``sampler``: "ddim" (ZeroNVS; ``eta`` applies) or "dpm" (DPM-Solver++, fewer steps).
-        Defaults for steps / guidance / eta come from the config.
+        Defaults for steps / guidance / eta come from the config. The regression objective
+        ignores them: one UNet pass.
         """
         cfg = self.config
         if sampler not in SAMPLERS:
@@ -420,14 +473,22 @@ class NVSModel(nn.Module):
             raise ValueError(f"sample: num_steps={num_steps} must be >= 1")
         out_hw = tuple(av_image.shape[-2:]) if out_hw is None else tuple(out_hw)
         cond = self.encode_condition(av_image, T_av_ih, fovy)
+        if cfg.objective == "regression":
+            return self.to_uint8(self.regress(cond), out_hw)
         scheduler = SAMPLERS[sampler].from_config(self.scheduler.config)
         scheduler.set_timesteps(num_steps, device=cond.concat.device)
         x = _randn(cond.concat.shape, generator, cond.concat) * scheduler.init_noise_sigma
         step_kwargs = {"eta": eta} if sampler == "ddim" else {}
-        for t in scheduler.timesteps:
-            out = self.predict(scheduler.scale_model_input(x, t), t, cond, guidance_scale)
+        n_guided = self.guided_steps(guidance_steps, len(scheduler.timesteps))
+        for i, t in enumerate(scheduler.timesteps):
+            g = guidance_scale if i < n_guided else 1.0
+            out = self.predict(scheduler.scale_model_input(x, t), t, cond, g)
             x = scheduler.step(out, t, x, generator=generator, **step_kwargs).prev_sample
-        img = _resize(self.decode_latent(x).float(), out_hw)
+        return self.to_uint8(x, out_hw)
+
+    def to_uint8(self, z: torch.Tensor, out_hw: tuple[int, int]) -> torch.Tensor:
+        """Scaled latent [B, C, h, w] -> uint8 images [B, 3, *out_hw]."""
+        img = _resize(self.decode_latent(z).float(), out_hw)
         return ((img + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
 
 
@@ -439,6 +500,16 @@ class NVSModule(TensorDictModuleBase):
     [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims (flattened
     into one model batch). Runs under no_grad on the model's device; outputs go back to the
     input's device. ``seed`` fixes the sampling noise stream.
+
+    Speed settings (each validated here, resolved on the device the model runs on):
+    ``guidance_steps``: CFG only on the first k steps / a fraction (``NVSModel.guided_steps``).
+    ``amp``: "none", "bf16", "fp16" or "auto" = the device's fast low precision (bf16 on CUDA
+    with bf16 and on AMX CPUs, fp16 on other CUDA GPUs), kept only if the first batch sampled
+    with it matches fp32 within ``amp_tolerance_db`` PSNR (``amp_check`` records the probe);
+    None keeps ``amp_dtype``. ``attention``: "sdpa" (diffusers' default ``AttnProcessor2_0``,
+    torch's fused scaled_dot_product_attention) or "eager" (``AttnProcessor``), for UNet and VAE.
+    ``compile``: torch.compile the UNet in place (True, or a mode: "reduce-overhead" uses CUDA
+    graphs); the first call per batch shape pays the compilation.
     """
 
     def __init__(
@@ -452,6 +523,11 @@ class NVSModule(TensorDictModuleBase):
         out_hw: tuple[int, int] | None = None,
         seed: int | None = 0,
         amp_dtype: torch.dtype | None = None,
+        guidance_steps: int | float | None = None,
+        amp: str | None = None,
+        amp_tolerance_db: float = 35.0,
+        attention: str = "sdpa",
+        compile: bool | str = False,
         in_keys=(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)),
         out_key=keys.IH_IMAGE,
     ):
@@ -460,14 +536,65 @@ class NVSModule(TensorDictModuleBase):
             raise ValueError(f"NVSModule: sampler={sampler!r}, expected one of {sorted(SAMPLERS)}")
         if out_hw is not None and (len(out_hw) != 2 or min(out_hw) < 1):
             raise ValueError(f"NVSModule: out_hw={out_hw}, expected (H, W) positive")
+        NVSModel.guided_steps(guidance_steps, 1)  # validates
+        if amp not in (None, *self.AMP_DTYPES, "auto"):
+            raise ValueError(f"NVSModule: amp={amp!r}, expected one of {[*self.AMP_DTYPES, 'auto']} or None")
+        if attention not in ("sdpa", "eager"):
+            raise ValueError(f"NVSModule: attention={attention!r}, expected 'sdpa' or 'eager'")
         self.model = model.eval()
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
-        self.sample_kwargs = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta)
+        self.sample_kwargs = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta,
+                                  guidance_steps=guidance_steps)
         self.out_hw = None if out_hw is None else tuple(int(v) for v in out_hw)
         self.seed = seed
-        self.amp_dtype = amp_dtype
+        self.amp_dtype = self.AMP_DTYPES[amp] if amp in self.AMP_DTYPES else amp_dtype
+        self._amp_auto, self.amp_tolerance_db, self.amp_check = amp == "auto", float(amp_tolerance_db), None
         self._generator = None
+        self.set_attention(attention)
+        if compile:
+            self.model.unet.compile(**({} if compile is True else {"mode": str(compile)}))
+
+    AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+    def set_attention(self, attention: str) -> None:
+        """Attention kernels of the UNet (and VAE): "sdpa" (fused SDPA) or "eager" (explicit softmax)."""
+        from diffusers.models.attention_processor import AttnProcessor, AttnProcessor2_0
+
+        for part in (self.model.unet, self.model.vae):
+            if part is not None:
+                part.set_attn_processor(AttnProcessor2_0() if attention == "sdpa" else AttnProcessor())
+
+    @staticmethod
+    def fast_amp_dtype(device: torch.device) -> torch.dtype | None:
+        """The low precision that runs fast on ``device``, or None (full precision is fastest)."""
+        if device.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        if device.type == "cpu" and getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)():
+            return torch.bfloat16
+        return None
+
+    def _sample(self, img, pose, fov, generator, amp_dtype):
+        ctx = torch.autocast(img.device.type, dtype=amp_dtype) if amp_dtype is not None else contextlib.nullcontext()
+        with ctx:
+            return self.model.sample(img, pose, fov, generator=generator, out_hw=self.out_hw, **self.sample_kwargs)
+
+    def _resolve_auto_amp(self, img, pose, fov) -> None:
+        """amp="auto": sample this batch in fp32 and in the fast dtype with the same noise; keep the
+        fast dtype only if the outputs agree within ``amp_tolerance_db`` PSNR (uint8 images)."""
+        self._amp_auto = False
+        cand = self.fast_amp_dtype(img.device)
+        if cand is None:
+            self.amp_dtype, self.amp_check = None, {"candidate": None, "chosen": "none"}
+            return
+        seed = 0 if self.seed is None else self.seed
+        ref, low = (self._sample(img, pose, fov, torch.Generator(img.device).manual_seed(seed), d).float()
+                    for d in (None, cand))
+        mse = ((ref - low) ** 2).mean().item()
+        psnr = float("inf") if mse == 0 else 10.0 * math.log10(255.0**2 / mse)
+        self.amp_dtype = cand if psnr >= self.amp_tolerance_db else None
+        self.amp_check = {"candidate": str(cand).replace("torch.", ""), "psnr_vs_fp32": psnr,
+                          "tolerance_db": self.amp_tolerance_db, "chosen": str(self.amp_dtype).replace("torch.", "")}
 
     @property
     def device(self) -> torch.device:
@@ -500,13 +627,10 @@ class NVSModule(TensorDictModuleBase):
         out_dev = img.device
         if tuple(fov.shape[: len(lead)]) != tuple(lead) or fov.numel() != n:
             raise ValueError(f"NVSModule: {k_fov} {tuple(fov.shape)} must be [..., 1] with leading dims {tuple(lead)}")
-        fov = fov.reshape(n)
-        ctx = torch.autocast(dev.type, dtype=self.amp_dtype) if self.amp_dtype is not None else contextlib.nullcontext()
-        with ctx:
-            out = self.model.sample(
-                img.reshape(n, *img.shape[-3:]).to(dev), pose.reshape(n, 4, 4).to(dev), fov.to(dev),
-                generator=self._gen(), out_hw=self.out_hw, **self.sample_kwargs,
-            )
+        img, pose, fov = img.reshape(n, *img.shape[-3:]).to(dev), pose.reshape(n, 4, 4).to(dev), fov.reshape(n).to(dev)
+        if self._amp_auto:
+            self._resolve_auto_amp(img, pose, fov)
+        out = self._sample(img, pose, fov, self._gen(), self.amp_dtype)
         tensordict.set(self.out_keys[0], out.reshape(*lead, *out.shape[-3:]).to(out_dev))
         return tensordict
 

@@ -6,6 +6,8 @@ The calibration file (YAML or JSON, chosen by suffix; ``.yml``/``.yaml`` or ``.j
     T_av_ih_t0:    the in-hand camera in the agent-view camera frame at the first imported frame
 
 each either as a 4x4 matrix (list of 4 rows) or as ``{position: [x, y, z], quaternion: [x, y, z, w]}``.
+Optionally ``K_av`` / ``K_ih``: camera intrinsics, a 3x3 matrix or ``{fx, fy, cx, cy[, size: [H, W]]}``
+(used by :mod:`synih.data.import_lerobot` when the dataset has none).
 Camera frames use OpenCV axes (x right, y down, z forward), like every pose in our files.
 :func:`synih.geometry.calibrate_world_to_av` turns them into T_W->AV (see :mod:`synih.data.import_bag`).
 """
@@ -22,6 +24,7 @@ import yaml
 from synih.geometry import check_se3, invert_se3, make_se3, quat_xyzw_to_matrix
 
 CALIB_KEYS = ("T_gripper_ih", "T_av_ih_t0")
+INTRINSICS_KEYS = ("K_av", "K_ih")  # optional: camera intrinsics (LeRobot imports)
 QUAT_NORM_TOL = 1e-3
 
 
@@ -78,9 +81,7 @@ def transform_from_value(value, path, key: str) -> np.ndarray:
     return T
 
 
-def load_calibration(path) -> Calibration:
-    """Read and validate a calibration file; any problem is a one-line ValueError naming file and key."""
-    path = Path(path)
+def _read_mapping(path: Path) -> dict:
     try:
         text = path.read_text()
     except OSError as e:
@@ -91,10 +92,52 @@ def load_calibration(path) -> Calibration:
         raise _err(path, "file", f"not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'} ({str(e).splitlines()[0]})")
     if not isinstance(data, dict):
         raise _err(path, "file", f"expected a mapping with keys {list(CALIB_KEYS)}, got {type(data).__name__}")
+    return data
+
+
+def load_calibration(path) -> Calibration:
+    """Read and validate a calibration file; any problem is a one-line ValueError naming file and key."""
+    path = Path(path)
+    data = _read_mapping(path)
     for k in CALIB_KEYS:
         if k not in data:
             raise _err(path, k, f"missing (expected keys {list(CALIB_KEYS)})")
     return Calibration(**{k: transform_from_value(data[k], path, k) for k in CALIB_KEYS})
+
+
+def intrinsics_from_value(value, path, key: str) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """A 3x3 pinhole matrix or ``{fx, fy, cx, cy[, size: [H, W]]}`` -> (K float64 [3, 3], the (H, W)
+    the intrinsics refer to, or None: the images' own resolution)."""
+    size = None
+    if isinstance(value, dict):
+        missing = [k for k in ("fx", "fy", "cx", "cy") if k not in value]
+        if missing:
+            raise _err(path, key, f"missing {missing[0]!r} (expected a 3x3 matrix or {{fx, fy, cx, cy[, size: [H, W]]}})")
+        fx, fy, cx, cy = (_numbers([value[k]], path, f"{key}.{k}", 1)[0] for k in ("fx", "fy", "cx", "cy"))
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        if value.get("size") is not None:
+            hw = _numbers(value["size"], path, f"{key}.size", 2)
+            if (hw < 1).any() or (hw != np.round(hw)).any():
+                raise _err(path, f"{key}.size", f"{hw.tolist()}, expected [H, W] positive integers")
+            size = (int(hw[0]), int(hw[1]))
+    else:
+        try:
+            K = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise _err(path, key, f"expected a 3x3 matrix or {{fx, fy, cx, cy}}, got {value!r}")
+        if K.shape != (3, 3) or not np.isfinite(K).all():
+            raise _err(path, key, f"expected a finite 3x3 matrix (or {{fx, fy, cx, cy}}), got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - [0.0, 0.0, 1.0]).max() > 1e-9:
+        raise _err(path, key, f"{K.ravel().tolist()} is not a pinhole matrix (fx, fy > 0, last row 0 0 1)")
+    return K, size
+
+
+def load_intrinsics(path) -> dict[str, tuple[np.ndarray, tuple[int, int] | None]]:
+    """Optional intrinsics entries of a calibration file: {key: (K, size)} for each of
+    :data:`INTRINSICS_KEYS` present (``K_av``, ``K_ih``; format of :func:`intrinsics_from_value`)."""
+    path = Path(path)
+    data = _read_mapping(path)
+    return {k: intrinsics_from_value(data[k], path, k) for k in INTRINSICS_KEYS if data.get(k) is not None}
 
 
 def project(point_w, K, T_w_cam) -> np.ndarray:
@@ -122,4 +165,5 @@ def reprojection_error(point_w, K_av, T_w_av, K_ih, T_w_ih, uv_av, uv_ih) -> dic
     return {"av_px": float(np.mean(e_av)), "ih_px": float(np.mean(e_ih)), "max_px": float(max(e_av.max(), e_ih.max()))}
 
 
-__all__ = ["CALIB_KEYS", "Calibration", "load_calibration", "project", "reprojection_error", "transform_from_value"]
+__all__ = ["CALIB_KEYS", "INTRINSICS_KEYS", "Calibration", "intrinsics_from_value", "load_calibration",
+           "load_intrinsics", "project", "reprojection_error", "transform_from_value"]

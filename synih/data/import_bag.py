@@ -40,8 +40,9 @@ import torch.nn.functional as F
 
 from synih.data import schema
 from synih.data.calibration import Calibration, load_calibration
-from synih.data.hdf5 import DemoWriter, Episode
-from synih.geometry import calibrate_world_to_av, make_se3, quat_xyzw_to_matrix, relative_pose_from_gripper
+from synih.data.hdf5 import DemoWriter
+from synih.data.real_episode import real_episode
+from synih.geometry import make_se3, quat_xyzw_to_matrix
 
 ENCODINGS = ("rgb8", "bgr8")
 
@@ -247,56 +248,15 @@ def build_episode(data: dict, calib: Calibration, cfg: ImportConfig, T_w_av: np.
         raise ValueError(f"{source}: {len(frames)} of {len(av_stamps)} agent-view frames have an in-hand image, pose"
                          f" (and joint state) within {cfg.tolerance_ms} ms; expected at least 2 (dropped per topic: {dropped})")
     T_w_g = np.stack([data["pose"][1][i] for i in idx["pose"][frames]])
-    if T_w_av is None:
-        T_w_av = calibrate_world_to_av(T_w_g[0], calib.T_gripper_ih, calib.T_av_ih_t0)
-    T_av_ih = relative_pose_from_gripper(T_w_av, T_w_g, calib.T_gripper_ih)
-    n = len(frames)
     av_img = np.stack([data["av_image"][1][i] for i in frames])
     ih_img = np.stack([data["ih_image"][1][i] for i in idx["ih_image"][frames]])
     K_av = _intrinsic_for(data["av_K"], data["src_hw"]["av"], cfg.size, f"{source}: {cfg.topics.av_info}")
     K_ih = _intrinsic_for(data["ih_K"], data["src_hw"]["ih"], cfg.size, f"{source}: {cfg.topics.ih_info}")
-    if "joints" in data:
-        qpos = np.stack([data["joints"][1][i] for i in idx["joints"][frames]])
-        o = qpos[:, 0]
-        span = o.max() - o.min()
-        g = 2.0 * (o - o.min()) / span - 1.0 if span > 0 else np.zeros(n)
-    else:
-        qpos, g = np.zeros((n, 2)), np.zeros(n)
-    pos = T_w_g[:, :3, 3]
-    quat = _matrix_to_quat_xyzw(T_w_g[:, :3, :3])
-    dpos = np.concatenate([np.diff(pos, axis=0), np.zeros((1, 3))]) / cfg.pos_scale
-    if np.abs(dpos).max() > 1.0:
-        t = int(np.abs(dpos).max(-1).argmax())
-        raise ValueError(f"{source}: frame {t}: the gripper moves {np.abs(dpos[t]).max() * cfg.pos_scale:.4f} m in one"
-                         f" step, more than pos_scale={cfg.pos_scale} m (one unit of action); raise pos_scale")
-    actions = np.concatenate([dpos, np.append(g[1:], g[-1])[:, None]], -1)
-    rewards = np.zeros(n)
-    rewards[-1] = 1.0
-    dones = np.zeros(n, dtype=np.int64)
-    dones[-1] = 1
-    obs = {
-        "obs/agentview_image": av_img,
-        "obs/robot0_eye_in_hand_image": ih_img,
-        "obs/robot0_eef_pos": pos,
-        "obs/robot0_eef_quat": quat,
-        "obs/robot0_gripper_qpos": qpos,
-        "obs/agentview_extrinsic": np.broadcast_to(T_w_av, (n, 4, 4)).copy(),
-        "obs/robot0_eye_in_hand_extrinsic": T_w_av @ T_av_ih,
-        "obs/agentview_intrinsic": np.broadcast_to(K_av, (n, 3, 3)).copy(),
-        "obs/robot0_eye_in_hand_intrinsic": np.broadcast_to(K_ih, (n, 3, 3)).copy(),
-    }
-    ep = Episode(actions=actions, states=np.concatenate([pos, quat], -1), rewards=rewards, dones=dones, obs=obs,
-                 model_file="", attrs={"source_bag": source, "stamps_ns": av_stamps[frames],
-                                       "dropped_frames": report["dropped"]})
+    qpos = np.stack([data["joints"][1][i] for i in idx["joints"][frames]]) if "joints" in data else None
+    attrs = {"source_bag": source, "stamps_ns": av_stamps[frames], "dropped_frames": report["dropped"]}
+    ep, T_w_av = real_episode(av_img, ih_img, T_w_g, qpos, K_av, K_ih, calib, T_w_av, cfg.pos_scale, source,
+                              list(range(len(frames))), attrs)
     return ep, report, T_w_av
-
-
-def _matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices [N, 3, 3] -> unit quaternions [N, 4] (x, y, z, w), w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(R).as_quat()
-    return np.where(q[:, 3:4] < 0, -q, q)
 
 
 def import_bags(bags, calib, out, cfg: ImportConfig = ImportConfig(), extend: bool = False) -> list[dict]:

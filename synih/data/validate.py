@@ -133,8 +133,8 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
         raise dataset_error(path, "data", "no demo_N groups")
     fields = schema.ALL_FIELDS if require_rendered else tuple(x for x in schema.ALL_FIELDS if x not in schema.RENDERED_FIELDS)
     image_hw, num_samples, dims = {}, {}, {}
-    # Real-robot recordings (synih.data.import_bag) have no simulator scene to replay.
-    simulated = env_args.get("env_kwargs", {}).get("source") != "rosbag"
+    # Real-robot recordings (synih.data.import_bag / import_lerobot) have no simulator scene to replay.
+    simulated = env_args.get("env_kwargs", {}).get("source") not in ("rosbag", "lerobot")
     for name in demos:
         grp = data[name]
         n = grp.attrs.get("num_samples")

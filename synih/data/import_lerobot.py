@@ -1,0 +1,564 @@
+"""Import a LeRobot v3 dataset (parquet + mp4) into our demonstration schema, one demo per episode.
+
+Read with pyarrow and PyAV (lerobot itself needs Python >= 3.12); written in the schema of
+:mod:`synih.data.schema` like :mod:`synih.data.import_bag`.
+
+Layout read (LeRobot ``codebase_version`` v3.x; assumptions stated where the format leaves room):
+- ``meta/info.json``: ``fps``, ``features`` ({key: {dtype, shape, names[, info]}}), and the path
+  templates ``data_path`` (``{chunk_index}``, ``{file_index}``) and ``video_path`` (also ``{video_key}``).
+- ``meta/episodes/chunk-*/file-*.parquet``: one row per episode with ``episode_index``, ``length``,
+  ``data/chunk_index``, ``data/file_index``, ``dataset_from_index``, ``dataset_to_index`` (global
+  ``index`` range, end exclusive) and per camera ``videos/<key>/chunk_index|file_index|from_timestamp``.
+- ``data/chunk-*/file-*.parquet``: one row per frame (``index``, ``episode_index``, ``frame_index``,
+  ``timestamp`` in seconds from the episode start, and the features; vectors as list columns).
+- ``videos/<key>/chunk-*/file-*.mp4``: several episodes back to back; a frame's time in the file is
+  ``from_timestamp + timestamp``. The nearest decoded frame within ``tolerance_ms`` is taken (0.1 ms
+  by default, LeRobot's own ``tolerance_s=1e-4``); a frame without one in either camera is dropped
+  and counted per camera in the report. Only ``dtype: video`` camera features are read.
+
+Per frame T_W->gripper comes from one of
+- a pose feature (``pose``): position (m) + unit quaternion of the gripper frame in the robot's
+  world/base frame, 7 entries of a feature picked by ``names`` or from ``index``, quaternion
+  order ``xyzw`` (ROS, scipy, robosuite) or ``wxyz`` (MuJoCo);
+- forward kinematics (``fk``): joint positions of a feature written into the named hinge/slide
+  joints of a user-supplied MJCF (radians or degrees; slide joints in metres), ``mj_kinematics``,
+  then the named body's (or site's) world pose (the MJCF world = the robot's base frame).
+Then the calibration chain of :mod:`synih.data.import_bag`: T_W->AV from the first kept frame of
+the first imported episode and the calibration file, T_AV->IH(t) per frame; extrinsics written
+as there (agent view T_W->AV, in-hand T_W->AV @ T_AV->IH(t)). Intrinsics: ``K_av`` / ``K_ih`` of the
+calibration file (:func:`synih.data.calibration.load_intrinsics`), else
+``features[<camera>]["info"]["intrinsics"]`` of info.json (not a LeRobot standard field; same
+format), taken at the video's resolution unless a ``size`` is given, and scaled to ``size``.
+Images are resized bilinearly (:func:`synih.data.import_bag.resize_image`).
+
+Actions, states, rewards and ``model_file`` follow the bag importer (next end-effector
+displacement / ``pos_scale`` + gripper opening in [-1, 1]; the dataset's own ``action`` is in the
+robot's units and not used). The gripper opening is read from ``gripper_names`` (1 or 2 entries of
+``gripper_key``; zeros when not given).
+
+CLI: ``python -m synih.data.import_lerobot ROOT --out demos.hdf5 --calibration calib.yaml
+--av-key observation.images.front --ih-key observation.images.wrist --pose-key observation.state
+--pose-names x y z qx qy qz qw`` (or ``--mjcf robot.xml --joint-key observation.state --body gripper``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from synih.data import schema
+from synih.data.calibration import Calibration, intrinsics_from_value, load_calibration, load_intrinsics
+from synih.data.hdf5 import DemoWriter
+from synih.data.real_episode import real_episode
+from synih.data.import_bag import resize_image, scale_intrinsics
+from synih.data.validate import validate_dataset
+from synih.geometry import make_se3, quat_xyzw_to_matrix
+
+SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
+QUAT_ORDERS = ("xyzw", "wxyz")
+JOINT_UNITS = ("rad", "deg")
+QUAT_NORM_TOL = 1e-2  # float32 poses; a larger deviation means the wrong entries were picked
+CAMERAS = {"av": "K_av", "ih": "K_ih"}
+
+
+@dataclass(frozen=True)
+class PoseSource:
+    """Gripper pose feature: ``key``, the 7 entries [x, y, z, quaternion] by ``names`` or from ``index``."""
+
+    key: str
+    names: tuple[str, ...] = ()
+    index: int = 0
+    quat_order: str = "xyzw"
+
+    def __post_init__(self):
+        if self.quat_order not in QUAT_ORDERS:
+            raise ValueError(f"quat_order={self.quat_order!r}: expected one of {QUAT_ORDERS}")
+        if self.names and len(self.names) != 7:
+            raise ValueError(f"--pose-names {list(self.names)}: expected 7 names (x y z and the quaternion)")
+        if self.index < 0:
+            raise ValueError(f"--pose-index {self.index}: expected >= 0")
+
+
+@dataclass(frozen=True)
+class FKSource:
+    """Forward kinematics: joint values of feature ``joint_key`` (entries ``joint_names``, default
+    those named like an MJCF joint) into the MJCF joints ``mjcf_joints`` (default the same names);
+    ``body``: the MJCF body or site whose world pose is T_W->gripper."""
+
+    mjcf: Path
+    joint_key: str
+    body: str
+    joint_names: tuple[str, ...] = ()
+    mjcf_joints: tuple[str, ...] = ()
+    units: str = "rad"
+
+    def __post_init__(self):
+        if self.units not in JOINT_UNITS:
+            raise ValueError(f"--joint-units {self.units!r}: expected one of {JOINT_UNITS}")
+        if self.mjcf_joints and self.joint_names and len(self.mjcf_joints) != len(self.joint_names):
+            raise ValueError(f"--mjcf-joints has {len(self.mjcf_joints)} names, --joint-names {len(self.joint_names)}")
+
+
+@dataclass(frozen=True)
+class LeRobotImportConfig:
+    """What to import and how. ``size``: (H, W) of both stored images; ``episodes``: episode
+    indices to import (empty: all); exactly one of ``pose`` / ``fk``."""
+
+    av_key: str
+    ih_key: str
+    pose: PoseSource | None = None
+    fk: FKSource | None = None
+    size: tuple[int, int] = (180, 320)
+    tolerance_ms: float = 0.1
+    pos_scale: float = 0.05
+    gripper_key: str | None = None
+    gripper_names: tuple[str, ...] = ()
+    episodes: tuple[int, ...] = ()
+    env_name: str = "real_robot"
+
+    def __post_init__(self):
+        if len(self.size) != 2 or min(self.size) < 1:
+            raise ValueError(f"size={self.size}: expected (H, W) with positive ints")
+        if not self.tolerance_ms > 0:
+            raise ValueError(f"tolerance_ms={self.tolerance_ms}: expected > 0")
+        if not self.pos_scale > 0:
+            raise ValueError(f"pos_scale={self.pos_scale}: expected > 0")
+        if self.pose is not None and self.fk is not None:
+            raise ValueError("give the gripper pose either by --pose-key or by --mjcf/--joint-key, not both")
+        if len(self.gripper_names) > 2:
+            raise ValueError(f"--gripper-names {list(self.gripper_names)}: expected 1 or 2 entries")
+
+
+# ----------------------------------------------------------------------------- dataset metadata
+
+def _one_line(msg) -> str:
+    return " ".join(str(msg).split())
+
+
+def read_info(root: Path) -> dict:
+    """``meta/info.json``, checked to be a v3 dataset with the fields this importer reads."""
+    path = root / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text())
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror or type(e).__name__}); is {root} a LeRobot dataset root?")
+    except ValueError as e:
+        raise ValueError(_one_line(f"{path}: not valid JSON ({e})"))
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3"):
+        raise ValueError(f"{path}: codebase_version {version!r}, expected v3.x (convert older datasets with"
+                         " LeRobot's v2.1 -> v3.0 conversion script)")
+    for k in ("fps", "features", "data_path", "video_path"):
+        if k not in info:
+            raise ValueError(f"{path}: missing {k!r} (expected a LeRobot v3 info.json)")
+    return info
+
+
+def feature(info: dict, key: str, flag: str, root: Path) -> dict:
+    """``info["features"][key]``; a one-line error naming the flag and the features present."""
+    feats = info["features"]
+    if key not in feats:
+        raise ValueError(f"{root}/meta/info.json: feature {key!r} ({flag}) not in the dataset; it has {sorted(feats)}")
+    return feats[key]
+
+
+def feature_names(feat: dict) -> list[str] | None:
+    """Entry names of a feature: a list, or LeRobot's older ``{"motors": [...]}`` form; None if absent."""
+    names = feat.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    return [str(n) for n in names] if isinstance(names, list) else None
+
+
+def select(info: dict, root: Path, key: str, names, flag: str, start: int = 0, count: int | None = None) -> list[int]:
+    """Indices into feature ``key``'s values: of ``names`` in its ``names``, else ``start .. start+count``."""
+    feat = feature(info, key, flag, root)
+    width = int(np.prod(feat.get("shape", [1])))
+    if names:
+        have = feature_names(feat)
+        if have is None:
+            raise ValueError(f"{root}/meta/info.json: feature {key!r} has no 'names'; select its entries by index"
+                             f" instead of {flag}")
+        missing = [n for n in names if n not in have]
+        if missing:
+            raise ValueError(f"{flag}: {missing[0]!r} is not an entry of feature {key!r}; its names are {have}")
+        return [have.index(n) for n in names]
+    count = width - start if count is None else count
+    if start + count > width:
+        raise ValueError(f"{flag}: entries {start}..{start + count - 1} of feature {key!r}, which has {width} values")
+    return list(range(start, start + count))
+
+
+def read_episodes(root: Path, video_keys) -> list[dict]:
+    """Rows of ``meta/episodes/chunk-*/file-*.parquet`` (sorted by episode_index) with the columns we read."""
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise ValueError(f"{root}/meta/episodes: no chunk-*/file-*.parquet files (expected LeRobot v3 episode metadata)")
+    cols = ["episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index"]
+    cols += [f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index", "from_timestamp")]
+    rows = []
+    for f in files:
+        have = set(pq.read_schema(f).names)
+        missing = [c for c in cols if c not in have]
+        if missing:
+            raise ValueError(f"{f}: column {missing[0]!r} missing (expected LeRobot v3 episode metadata)")
+        rows += pq.read_table(f, columns=cols).to_pylist()
+    if not rows:
+        raise ValueError(f"{root}/meta/episodes: no episode rows")
+    return sorted(rows, key=lambda r: r["episode_index"])
+
+
+def column_values(table, key: str, where: str) -> np.ndarray:
+    """A parquet column -> float64 [N, D] (list columns flattened; scalars as D = 1)."""
+    import pyarrow as pa
+
+    if key not in table.column_names:
+        raise ValueError(f"{where}: column {key!r} missing")
+    col = table.column(key).combine_chunks()
+    n = len(col)
+    while pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
+        col = col.flatten()
+    x = np.asarray(col.to_numpy(zero_copy_only=False), dtype=np.float64)
+    if n and x.size % n:
+        raise ValueError(f"{where}: column {key!r} has rows of different lengths")
+    return x.reshape(n, -1)
+
+
+# ----------------------------------------------------------------------------- poses
+
+def pose_matrices(values: np.ndarray, quat_order: str, where: str) -> np.ndarray:
+    """[N, 7] (x, y, z, quaternion in ``quat_order``) -> T_W->gripper [N, 4, 4]."""
+    q = values[:, 3:7] if quat_order == "xyzw" else values[:, [4, 5, 6, 3]]
+    norm = np.linalg.norm(q, axis=-1)
+    bad = np.abs(norm - 1.0) > QUAT_NORM_TOL
+    if bad.any():
+        t = int(np.argmax(bad))
+        raise ValueError(f"{where}: frame {t}: quaternion {values[t, 3:7].round(4).tolist()} has norm {norm[t]:.4f};"
+                         " expected a unit quaternion (check --pose-names/--pose-index and --quat-order)")
+    return make_se3(quat_xyzw_to_matrix(q / norm[:, None]), values[:, :3])
+
+
+class ForwardKinematics:
+    """T_W->body [N, 4, 4] from joint positions [N, J] with MuJoCo (``mj_kinematics``) on an MJCF."""
+
+    def __init__(self, mjcf, body: str, units: str = "rad"):
+        import mujoco
+
+        self.mujoco, self.mjcf, self.units = mujoco, mjcf, units
+        try:
+            self.model = mujoco.MjModel.from_xml_path(str(mjcf))
+        except (ValueError, OSError) as e:  # mujoco reports a bad or missing file as ValueError
+            raise ValueError(_one_line(f"{mjcf}: cannot be loaded as MJCF (--mjcf): {e}"))
+        m = self.model
+        self.data = mujoco.MjData(m)
+        self.joint_names = [m.joint(i).name for i in range(m.njnt)]
+        self.adr, self.scale = [], []
+        self.body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+        self.site = -1 if self.body >= 0 else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, body)
+        if self.body < 0 and self.site < 0:
+            bodies = [m.body(i).name for i in range(m.nbody)]
+            raise ValueError(f"{mjcf}: no body or site {body!r} (--body); bodies are {bodies}")
+
+    def bind(self, joints) -> "ForwardKinematics":
+        """Drive the MJCF hinge/slide ``joints`` (in order) by the columns of the joint array."""
+        mj, m = self.mujoco, self.model
+        self.adr, self.scale = [], []
+        for j in joints:
+            jid = mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j)
+            if jid < 0:
+                raise ValueError(f"{self.mjcf}: joint {j!r} (--mjcf-joints) not in the model; it has {self.joint_names}")
+            jtype = m.jnt_type[jid]
+            if jtype not in (mj.mjtJoint.mjJNT_HINGE, mj.mjtJoint.mjJNT_SLIDE):
+                raise ValueError(f"{self.mjcf}: joint {j!r} is not a hinge or slide joint")
+            self.adr.append(int(m.jnt_qposadr[jid]))
+            self.scale.append(np.pi / 180.0 if self.units == "deg" and jtype == mj.mjtJoint.mjJNT_HINGE else 1.0)
+        return self
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        m, d, mj = self.model, self.data, self.mujoco
+        if np.shape(q)[-1] != len(self.adr):
+            raise ValueError(f"{self.mjcf}: {np.shape(q)[-1]} joint values for {len(self.adr)} bound joints")
+        out = np.empty((len(q), 4, 4))
+        for t, qt in enumerate(np.asarray(q, dtype=np.float64)):
+            d.qpos[:] = m.qpos0
+            d.qpos[self.adr] = qt * self.scale
+            mj.mj_kinematics(m, d)
+            if self.body >= 0:
+                pos, mat = d.xpos[self.body], d.xmat[self.body]
+            else:
+                pos, mat = d.site_xpos[self.site], d.site_xmat[self.site]
+            out[t] = make_se3(mat.reshape(3, 3), pos)
+        return out
+
+
+# ----------------------------------------------------------------------------- video frames
+
+def frames_at(path: Path, query_s: np.ndarray, tolerance_s: float, size) -> tuple[list, np.ndarray, tuple[int, int]]:
+    """Decode the frames of ``path`` nearest to the sorted times ``query_s`` [M] (seconds in the file).
+
+    Returns (images: per query the [H, W, 3] uint8 RGB frame resized to ``size`` or None when no
+    frame lies within ``tolerance_s``, |dt| [M] (inf when none), the video's (H, W)). Decodes only
+    from the keyframe before ``query_s[0]`` to ``query_s[-1] + tolerance_s``.
+    """
+    import av
+
+    if not path.is_file():
+        raise ValueError(f"{path}: video file missing")
+    best = np.full(len(query_s), np.inf)
+    images = [None] * len(query_s)
+    hw = None
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            start = max(0.0, float(query_s[0]) - tolerance_s)
+            container.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * stream.time_base)
+                if t > query_s[-1] + tolerance_s:
+                    break
+                lo = np.searchsorted(query_s, t - tolerance_s, side="left")
+                hi = np.searchsorted(query_s, t + tolerance_s, side="right")
+                closer = [i for i in range(lo, hi) if abs(t - query_s[i]) < best[i]]
+                if closer:
+                    rgb = frame.to_ndarray(format="rgb24")
+                    hw = rgb.shape[:2]
+                    img = resize_image(rgb, size)
+                    for i in closer:
+                        best[i], images[i] = abs(t - query_s[i]), img
+            if hw is None:
+                hw = (stream.codec_context.height, stream.codec_context.width)
+    except av.error.FFmpegError as e:
+        raise ValueError(_one_line(f"{path}: cannot be decoded ({e})"))
+    return images, best, hw
+
+
+# ----------------------------------------------------------------------------- one episode
+
+def _intrinsics(cam: str, key: str, info: dict, calib_K: dict, video_hw, size, root: Path, calib_path) -> np.ndarray:
+    """K [3, 3] at ``size`` for camera ``cam`` ("av" | "ih"), from the calibration file or info.json."""
+    name = CAMERAS[cam]
+    if name in calib_K:
+        K, hw = calib_K[name]
+    else:
+        value = (info["features"][key].get("info") or {}).get("intrinsics")
+        if value is None:
+            raise ValueError(f"no intrinsics for camera {key!r}: add {name} (3x3 or {{fx, fy, cx, cy}}) to the"
+                             f" --calibration file {calib_path} or 'intrinsics' to features[{key!r}].info of"
+                             f" {root}/meta/info.json")
+        K, hw = intrinsics_from_value(value, root / "meta" / "info.json", f"features[{key!r}].info.intrinsics")
+    return scale_intrinsics(K, tuple(hw or video_hw), size)
+
+
+def _gripper_qpos(values: np.ndarray) -> np.ndarray:
+    return np.stack([values[:, 0], -values[:, 0]], -1) if values.shape[1] == 1 else values
+
+
+def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.ndarray, K: dict, calib: Calibration,
+                  cfg: LeRobotImportConfig, T_w_av: np.ndarray | None, source: str):
+    """Calibrated :class:`Episode` from one episode's parquet rows and matched video frames.
+
+    ``frames``: {"av"|"ih": (images [T], |dt| [T])}. Returns (episode, report, T_w_av)."""
+    tol = cfg.tolerance_ms / 1000.0
+    ok = {cam: np.isfinite(dt) & (dt <= tol) for cam, (_, dt) in frames.items()}
+    keep = ok["av"] & ok["ih"]
+    idx = np.flatnonzero(keep)
+    n_all = len(keep)
+    report = {"source": source, "frames": n_all, "kept": int(len(idx)), "dropped": int(n_all - len(idx)),
+              "dropped_by_camera": {cam: int((~m).sum()) for cam, m in ok.items()}}
+    if len(idx) < 2:
+        raise ValueError(f"{source}: {len(idx)} of {n_all} frames have both camera frames within {cfg.tolerance_ms} ms"
+                         f" of their timestamp; expected at least 2 (dropped per camera: {report['dropped_by_camera']};"
+                         " raise --tolerance-ms)")
+    attrs = {"source_lerobot_episode": int(rows["episode_index"][0, 0]), "frame_index": rows["frame_index"][idx],
+             "timestamp": rows["timestamp"][idx], "dropped_frames": report["dropped"]}
+    ep, T_w_av = real_episode(np.stack([frames["av"][0][i] for i in idx]), np.stack([frames["ih"][0][i] for i in idx]),
+                              T_w_g_all[idx], qpos_all[idx], K["av"], K["ih"], calib, T_w_av, cfg.pos_scale, source,
+                              [int(rows["frame_index"][i]) for i in idx], attrs)
+    return ep, report, T_w_av
+
+
+# ----------------------------------------------------------------------------- the import
+
+class _Reader:
+    """Resolves an episode's parquet rows (tables cached per data file) and video files."""
+
+    def __init__(self, root: Path, info: dict, columns):
+        self.root, self.info, self.columns, self._tables = root, info, sorted(set(columns)), {}
+
+    def rows(self, ep: dict) -> dict:
+        """Episode ``ep``'s rows in frame order: {"frame_index" int [T], "timestamp" [T], feature: [T, D]}."""
+        import pyarrow.parquet as pq
+
+        rel = self.info["data_path"].format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
+        path = self.root / rel
+        if path not in self._tables:
+            if not path.is_file():
+                raise ValueError(f"{path}: data file missing (from meta/info.json data_path)")
+            have = set(pq.read_schema(path).names)
+            table = pq.read_table(path, columns=[c for c in self.columns if c in have])
+            self._tables[path] = {k: column_values(table, k, str(path)) for k in self.columns}
+        cols, e = self._tables[path], int(ep["episode_index"])
+        sel = np.flatnonzero(cols["episode_index"][:, 0] == e)
+        sel = sel[np.argsort(cols["frame_index"][sel, 0], kind="stable")]
+        lo, hi, index = int(ep["dataset_from_index"]), int(ep["dataset_to_index"]), cols["index"][sel, 0]
+        if len(sel) != hi - lo or (len(sel) and (index.min() != lo or index.max() != hi - 1)):
+            raise ValueError(f"{path}: episode {e} has {len(sel)} rows, but meta/episodes gives index {lo}..{hi - 1}")
+        rows = {k: v[sel] for k, v in cols.items()}
+        rows["frame_index"], rows["timestamp"] = rows["frame_index"][:, 0].astype(np.int64), rows["timestamp"][:, 0]
+        if len(sel) < 2 or np.any(np.diff(rows["timestamp"]) <= 0):
+            raise ValueError(f"{path}: episode {e}: {len(sel)} rows, expected at least 2 with increasing timestamps")
+        return rows
+
+    def video(self, key: str, ep: dict) -> tuple[Path, float]:
+        """The mp4 holding episode ``ep`` of camera ``key`` and the episode's start time in it (s)."""
+        p = f"videos/{key}/"
+        rel = self.info["video_path"].format(video_key=key, chunk_index=ep[p + "chunk_index"],
+                                             file_index=ep[p + "file_index"])
+        return self.root / rel, float(ep[p + "from_timestamp"])
+
+
+def _gripper_source(info: dict, root: Path, cfg: LeRobotImportConfig):
+    if cfg.pose is None and cfg.fk is None:
+        feats = sorted(k for k, f in info["features"].items() if f.get("dtype") not in ("video", "image"))
+        raise ValueError(f"{root}: no gripper pose given: pass --pose-key FEATURE (x y z + quaternion of the gripper,"
+                         f" with --pose-names/--pose-index) or --mjcf ROBOT.xml --joint-key FEATURE --body NAME"
+                         f" (joint positions for forward kinematics); its non-image features are {feats}")
+    if cfg.pose is not None:
+        p = cfg.pose
+        feature(info, p.key, "--pose-key", root)
+        return p.key, select(info, root, p.key, p.names, "--pose-names/--pose-index", p.index, 7), None
+    f = cfg.fk
+    fk = ForwardKinematics(f.mjcf, f.body, f.units)
+    names = list(f.joint_names)
+    joint_feature = feature(info, f.joint_key, "--joint-key", root)
+    if not names:
+        have = feature_names(joint_feature) or []
+        names = [n for n in have if n in fk.joint_names]
+        if not names:
+            raise ValueError(f"--joint-names: none of feature {f.joint_key!r}'s entries {have} is an MJCF joint"
+                             f" {fk.joint_names}; name the entries with --joint-names and the joints with --mjcf-joints")
+    joints = list(f.mjcf_joints) or names
+    if len(joints) != len(names):
+        raise ValueError(f"--mjcf-joints has {len(joints)} names for {len(names)} --joint-names entries")
+    return f.joint_key, select(info, root, f.joint_key, names, "--joint-names"), fk.bind(joints)
+
+
+def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: bool = False) -> list[dict]:
+    """Import the episodes of the LeRobot v3 dataset at ``root`` into ``out`` (written atomically
+    with :class:`DemoWriter`, then checked by :func:`validate_dataset`). ``calibration``: path of the calibration file (T_gripper_ih, T_av_ih_t0, and
+    optionally K_av / K_ih). Returns one report per episode (frames, kept, dropped, dropped_by_camera, demo)."""
+    root, calibration = Path(root), Path(calibration)
+    info = read_info(root)
+    for cam, key, flag in (("av", cfg.av_key, "--av-key"), ("ih", cfg.ih_key, "--ih-key")):
+        dtype = feature(info, key, flag, root).get("dtype")
+        if dtype != "video":
+            videos = sorted(k for k, f in info["features"].items() if f.get("dtype") == "video")
+            raise ValueError(f"{flag} {key!r}: dtype {dtype!r}, expected a 'video' feature; the dataset's videos"
+                             f" are {videos}")
+    calib = load_calibration(calibration)
+    calib_K = load_intrinsics(calibration)
+    pose_key, pose_idx, fk = _gripper_source(info, root, cfg)
+    grip_key = cfg.gripper_key or pose_key
+    feature(info, grip_key, "--gripper-key", root)
+    grip_idx = select(info, root, grip_key, cfg.gripper_names, "--gripper-names") if cfg.gripper_names else None
+    episodes = read_episodes(root, (cfg.av_key, cfg.ih_key))
+    have = [int(r["episode_index"]) for r in episodes]
+    if cfg.episodes:
+        missing = [e for e in cfg.episodes if e not in have]
+        if missing:
+            raise ValueError(f"--episodes: episode {missing[0]} not in {root} (it has {len(have)} episodes,"
+                             f" {have[0]}..{have[-1]})")
+        episodes = [r for r in episodes if int(r["episode_index"]) in cfg.episodes]
+    reader = _Reader(root, info, ("index", "episode_index", "frame_index", "timestamp", pose_key, grip_key))
+    tol = cfg.tolerance_ms / 1000.0
+    env_kwargs = {"source": SOURCE, "root": str(root), "codebase_version": info["codebase_version"],
+                  "robot_type": info.get("robot_type"), "fps": info["fps"], "av_key": cfg.av_key, "ih_key": cfg.ih_key,
+                  "episodes": [int(r["episode_index"]) for r in episodes], "tolerance_ms": cfg.tolerance_ms,
+                  "image_size": list(cfg.size), "pos_scale": cfg.pos_scale,
+                  "gripper_pose": {"pose_key": cfg.pose.key, "quat_order": cfg.pose.quat_order} if cfg.pose else
+                  {"mjcf": str(cfg.fk.mjcf), "joint_key": cfg.fk.joint_key, "body": cfg.fk.body, "units": cfg.fk.units}}
+    reports, T_w_av = [], None
+    with DemoWriter(out, schema.env_args(cfg.env_name, env_kwargs), extend=extend) as writer:
+        for ep in episodes:
+            e = int(ep["episode_index"])
+            source = f"{root}: episode {e}"
+            rows = reader.rows(ep)
+            pose = rows[pose_key][:, pose_idx]
+            T_w_g = fk(pose) if fk is not None else pose_matrices(pose, cfg.pose.quat_order, f"{source}: {pose_key}")
+            qpos = _gripper_qpos(rows[grip_key][:, grip_idx]) if grip_idx is not None else np.zeros((len(pose), 2))
+            frames, K = {}, {}
+            for cam, key in (("av", cfg.av_key), ("ih", cfg.ih_key)):
+                video, start = reader.video(key, ep)
+                imgs, dt, hw = frames_at(video, start + rows["timestamp"], tol, cfg.size)
+                frames[cam] = (imgs, dt)
+                K[cam] = _intrinsics(cam, key, info, calib_K, hw, cfg.size, root, calibration)
+            demo, report, T_w_av = build_episode(rows, frames, T_w_g, qpos, K, calib, cfg, T_w_av, source)
+            report["episode"] = e
+            report["demo"] = writer.add(demo)
+            reports.append(report)
+    validate_dataset(out)
+    return reports
+
+
+def main(argv=None) -> int:
+    d = LeRobotImportConfig("", "")
+    p = argparse.ArgumentParser(prog="python -m synih.data.import_lerobot", description=__doc__.split("\n")[0])
+    p.add_argument("root", type=Path, help="LeRobot v3 dataset root (holds meta/, data/, videos/)")
+    p.add_argument("--out", required=True, type=Path, help="demonstration file to write")
+    p.add_argument("--calibration", "--calib", required=True, type=Path,
+                   help="YAML/JSON with T_gripper_ih, T_av_ih_t0 (and optionally K_av, K_ih)")
+    p.add_argument("--av-key", required=True, help="agent-view camera feature, e.g. observation.images.front")
+    p.add_argument("--ih-key", required=True, help="in-hand camera feature, e.g. observation.images.wrist")
+    p.add_argument("--pose-key", help="feature with the gripper pose (x y z + quaternion)")
+    p.add_argument("--pose-names", nargs=7, default=None, metavar="NAME", help="its 7 entries by name")
+    p.add_argument("--pose-index", type=int, default=0, help="or the first of 7 consecutive entries")
+    p.add_argument("--quat-order", choices=QUAT_ORDERS, default="xyzw")
+    p.add_argument("--mjcf", type=Path, help="robot MJCF for forward kinematics from joint positions")
+    p.add_argument("--joint-key", help="feature with the joint positions (with --mjcf)")
+    p.add_argument("--joint-names", nargs="+", default=[],
+                   help="its entries to use (default: those named like MJCF joints)")
+    p.add_argument("--mjcf-joints", nargs="+", default=[], help="MJCF joints they drive (default: the same names)")
+    p.add_argument("--joint-units", choices=JOINT_UNITS, default="rad")
+    p.add_argument("--body", help="MJCF body or site of the gripper frame (with --mjcf)")
+    p.add_argument("--gripper-key", help="feature with the gripper opening (default: the pose/joint feature)")
+    p.add_argument("--gripper-names", nargs="+", default=[], help="1 or 2 entries of it")
+    p.add_argument("--episodes", type=int, nargs="+", default=[], help="episode indices (default: all)")
+    p.add_argument("--tolerance-ms", type=float, default=d.tolerance_ms, help="max |video time - frame timestamp|")
+    p.add_argument("--size", type=int, nargs=2, default=list(d.size), metavar=("H", "W"))
+    p.add_argument("--pos-scale", type=float, default=d.pos_scale)
+    p.add_argument("--env-name", default=d.env_name)
+    p.add_argument("--extend", action="store_true", help="append to an existing --out")
+    a = p.parse_args(argv)
+    try:
+        pose = fk = None
+        if a.pose_key:
+            pose = PoseSource(a.pose_key, tuple(a.pose_names or ()), a.pose_index, a.quat_order)
+        if a.mjcf or a.joint_key:
+            missing = [f for f, v in (("--mjcf", a.mjcf), ("--joint-key", a.joint_key), ("--body", a.body)) if not v]
+            if missing:
+                raise ValueError(f"forward kinematics needs --mjcf, --joint-key and --body; missing {' '.join(missing)}")
+            fk = FKSource(a.mjcf, a.joint_key, a.body, tuple(a.joint_names), tuple(a.mjcf_joints), a.joint_units)
+        cfg = LeRobotImportConfig(a.av_key, a.ih_key, pose, fk, tuple(a.size), a.tolerance_ms, a.pos_scale,
+                                  a.gripper_key, tuple(a.gripper_names), tuple(a.episodes), a.env_name)
+        reports = import_lerobot(a.root, a.calibration, a.out, cfg, extend=a.extend)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for r in reports:
+        print(f"{r['source']} -> {r['demo']}: kept {r['kept']}/{r['frames']} frames, dropped {r['dropped']}"
+              f" (beyond {cfg.tolerance_ms} ms, per camera: {r['dropped_by_camera']})")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,66 @@
+"""A demonstration from a real-robot recording: what the bag and LeRobot importers share.
+
+Given the kept frames of one recording (both camera images, the gripper pose T_W->gripper(t) and
+the gripper joint state), the calibration chain gives T_W->AV (from the first frame, unless
+given) and T_AV->IH(t); actions are the gripper's position deltas in units of ``pos_scale``
+metres plus the gripper command in [-1, 1], as our scripted experts write them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from synih.data.calibration import Calibration
+from synih.data.hdf5 import Episode
+from synih.geometry import calibrate_world_to_av, relative_pose_from_gripper
+
+
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices [N, 3, 3] -> unit quaternions [N, 4] (x, y, z, w), w >= 0."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat()
+    return np.where(q[:, 3:4] < 0, -q, q)
+
+
+def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray, qpos: np.ndarray | None,
+                 K_av: np.ndarray, K_ih: np.ndarray, calib: Calibration, T_w_av: np.ndarray | None,
+                 pos_scale: float, source: str, frame_labels, attrs: dict) -> tuple[Episode, np.ndarray]:
+    """(Episode, T_w_av) from N kept frames: images uint8 [N, H, W, 3], T_w_g [N, 4, 4], gripper
+    joint positions ``qpos`` [N, k] (None: unknown, zeros), intrinsics [3, 3] at the image size.
+    ``frame_labels[i]`` names frame i in the error raised when the gripper moves more than one
+    action unit (``pos_scale`` m) in a step."""
+    n = len(T_w_g)
+    if T_w_av is None:
+        T_w_av = calibrate_world_to_av(T_w_g[0], calib.T_gripper_ih, calib.T_av_ih_t0)
+    T_av_ih = relative_pose_from_gripper(T_w_av, T_w_g, calib.T_gripper_ih)
+    if qpos is None:
+        qpos, g = np.zeros((n, 2)), np.zeros(n)
+    else:
+        o = qpos[:, 0]
+        span = o.max() - o.min()
+        g = 2.0 * (o - o.min()) / span - 1.0 if span > 0 else np.zeros(n)
+    pos = T_w_g[:, :3, 3]
+    quat = matrix_to_quat_xyzw(T_w_g[:, :3, :3])
+    dpos = np.concatenate([np.diff(pos, axis=0), np.zeros((1, 3))]) / pos_scale
+    if np.abs(dpos).max() > 1.0:
+        t = int(np.abs(dpos).max(-1).argmax())
+        raise ValueError(f"{source}: frame {frame_labels[t]}: the gripper moves {np.abs(dpos[t]).max() * pos_scale:.4f} m"
+                         f" in one step, more than pos_scale={pos_scale} m (one unit of action); raise pos_scale")
+    actions = np.concatenate([dpos, np.append(g[1:], g[-1])[:, None]], -1)
+    rewards, dones = np.zeros(n), np.zeros(n, dtype=np.int64)
+    rewards[-1], dones[-1] = 1.0, 1
+    obs = {
+        "obs/agentview_image": av_images,
+        "obs/robot0_eye_in_hand_image": ih_images,
+        "obs/robot0_eef_pos": pos,
+        "obs/robot0_eef_quat": quat,
+        "obs/robot0_gripper_qpos": qpos,
+        "obs/agentview_extrinsic": np.broadcast_to(T_w_av, (n, 4, 4)).copy(),
+        "obs/robot0_eye_in_hand_extrinsic": T_w_av @ T_av_ih,
+        "obs/agentview_intrinsic": np.broadcast_to(K_av, (n, 3, 3)).copy(),
+        "obs/robot0_eye_in_hand_intrinsic": np.broadcast_to(K_ih, (n, 3, 3)).copy(),
+    }
+    ep = Episode(actions=actions, states=np.concatenate([pos, quat], -1), rewards=rewards, dones=dones, obs=obs,
+                 model_file="", attrs=attrs)
+    return ep, T_w_av

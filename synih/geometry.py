@@ -143,6 +143,14 @@ def relative_pose_from_gripper(T_w_av, T_w_gripper_t, T_gripper_ih):
     return compose(invert_se3(T_w_av), T_w_gripper_t, T_gripper_ih)
 
 
+def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions [N, 4] in (x, y, z, w) order with w >= 0 from rotation matrices [N, 3, 3] (numpy)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(R)).as_quat()
+    return np.where(q[:, 3:4] < 0, -q, q)
+
+
 def quat_xyzw_to_matrix(q):
     """Rotation matrices [..., 3, 3] from unit quaternions [..., 4] in (x, y, z, w) order, the
     order robosuite and scipy use."""

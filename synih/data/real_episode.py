@@ -12,15 +12,7 @@ import numpy as np
 
 from synih.data.calibration import Calibration
 from synih.data.hdf5 import Episode
-from synih.geometry import calibrate_world_to_av, relative_pose_from_gripper
-
-
-def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices [N, 3, 3] -> unit quaternions [N, 4] (x, y, z, w), w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    q = Rotation.from_matrix(R).as_quat()
-    return np.where(q[:, 3:4] < 0, -q, q)
+from synih.geometry import calibrate_world_to_av, matrix_to_quat_xyzw, relative_pose_from_gripper
 
 
 def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray, qpos: np.ndarray | None,

@@ -8,10 +8,14 @@ from synih.envs import render
 
 render.configure_gl_backend()  # must precede the first robosuite/mujoco import
 
-__all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "env_factory", "make_env"]
+__all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "SimRobot", "env_factory", "make_env"]
 
 
 def __getattr__(name):
+    if name == "SimRobot":
+        from synih.envs.sim_robot import SimRobot
+
+        return SimRobot
     if name in __all__:
         from synih.envs import robosuite_env
 

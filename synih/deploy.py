@@ -1,0 +1,512 @@
+"""Deployment: run a trained policy on a robot with a synthesized in-hand view, and log every step.
+
+Per control step :class:`DeployLoop` observes the robot (:class:`synih.robot.Robot`), resizes the
+agent view to the policy's input size (the import's bilinear resize), builds the tensordict the
+policy reads (the env's synih.keys), computes T_AV->IH(t) = inv(T_W->AV) @ T_W->gripper(t) @
+T_gripper->IH from the gripper pose and the :class:`CameraRig`, and, like the evaluation rollout's
+``MultiAction``, queries NVS -> policy once every ``n_action_steps`` steps and sends one action of
+the chunk per step. NVS runs only on the frames the next query reads (the last ``obs_horizon``
+before it). A :class:`RateLimiter` holds the loop to ``rate_hz``; late steps are counted as
+overruns. Every step goes to an HDF5 file (:class:`DeployLog`, flushed per step, so a crash
+leaves a readable file); every exit path (end, ``done``, exception, Ctrl-C) closes the robot and
+the log. Ctrl-C ends the run normally; an exception is re-raised after the cleanup.
+
+CLI::
+
+    python -m synih.deploy run --policy DIR --nvs DIR --robot sim --task lift --steps 200 --log run.h5
+    python -m synih.deploy replay run.h5 [--frames frames.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import h5py
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from synih import keys
+from synih.data.import_bag import resize_image
+from synih.modules.nvs import NVSModule
+from synih.modules.policy import VisuomotorPolicy
+from synih.modules.policy_module import PolicyActor
+from synih.robot import CameraRig, Observation, Robot
+
+logger = logging.getLogger("synih.deploy")
+
+LOG_FORMAT = "synih-deploy-log/1"
+FOVY_AV = keys.fovy_key(keys.AGENTVIEW)
+TIMINGS = ("observe_ms", "nvs_ms", "policy_ms", "act_ms", "work_ms")
+
+
+# ------------------------------------------------------------------------------ rate
+class RateLimiter:
+    """Hold a loop to ``rate_hz``: :meth:`wait` sleeps until the current period's deadline.
+
+    A step whose work ran past its deadline is an overrun: no sleep, and the schedule restarts
+    from now (a late step is not followed by a burst of catch-up steps). ``clock``/``sleep`` are
+    injectable (monotonic seconds) so the schedule can be checked without real time.
+    """
+
+    def __init__(self, rate_hz: float, clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"RateLimiter: rate_hz={rate_hz!r}, expected a positive number")
+        self.period = 1.0 / float(rate_hz)
+        self.clock, self.sleep = clock, sleep
+        self.waits = self.sleeps = self.overruns = 0
+        self.max_overrun_s = 0.0
+        self._deadline: float | None = None
+
+    def start(self) -> None:
+        """Begin the first period now."""
+        self._deadline = self.clock() + self.period
+
+    def wait(self) -> float:
+        """End the current period; returns its slack in seconds (< 0: overrun by that much)."""
+        if self._deadline is None:
+            self.start()
+        now = self.clock()
+        slack = self._deadline - now
+        self.waits += 1
+        if slack > 0:
+            self.sleep(slack)
+            self.sleeps += 1
+            self._deadline += self.period
+        else:
+            self.overruns += 1
+            self.max_overrun_s = max(self.max_overrun_s, -slack)
+            self._deadline = now + self.period
+        return slack
+
+
+# ------------------------------------------------------------------------------ log
+class DeployLog:
+    """Append-only HDF5 log, one row per control step.
+
+    Each row is a flat ``{name: array or scalar}`` (names may contain "/", i.e. HDF5 groups);
+    the first row fixes the datasets ([N, *shape], chunked per row, growing). After each row the
+    ``steps`` attribute is updated and the file flushed: a crashed process leaves a file whose
+    first ``steps`` rows are complete. ``meta`` (JSON) and the stop reason are file attributes.
+    """
+
+    def __init__(self, path, meta: dict):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.file = h5py.File(self.path, "w")
+        self.file.attrs["format"] = LOG_FORMAT
+        self.file.attrs["meta"] = json.dumps(meta)
+        self.file.attrs["steps"] = 0
+        self.file.attrs["stop_reason"] = "running"
+        self.file.flush()
+        self.steps = 0
+        self._names: tuple[str, ...] | None = None
+
+    def append(self, row: dict) -> None:
+        arrays = {k: np.asarray(v) for k, v in row.items()}
+        if self._names is None:
+            for k, a in arrays.items():
+                self.file.create_dataset(k, shape=(0, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype, chunks=(1, *a.shape))
+            self._names = tuple(arrays)
+        elif set(arrays) != set(self._names):
+            diff = sorted(set(arrays) ^ set(self._names))
+            raise ValueError(f"DeployLog {self.path}: step {self.steps} has keys differing from the first step's: {diff}")
+        for k, a in arrays.items():
+            ds = self.file[k]
+            if a.shape != ds.shape[1:]:
+                raise ValueError(f"DeployLog {self.path}: {k!r} at step {self.steps} has shape {a.shape}, expected {ds.shape[1:]}")
+            ds.resize(self.steps + 1, axis=0)
+            ds[self.steps] = a
+        self.steps += 1
+        self.file.attrs["steps"] = self.steps
+        self.file.flush()
+
+    def close(self, stop_reason: str, final: dict | None = None) -> None:
+        if not self.file.id.valid:
+            return
+        self.file.attrs["stop_reason"] = stop_reason
+        self.file.attrs["final"] = json.dumps(final or {})
+        self.file.close()
+
+
+def _datasets(f: h5py.File) -> dict[str, h5py.Dataset]:
+    out = {}
+    f.visititems(lambda name, obj: out.__setitem__(name, obj) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def _open_log(path) -> h5py.File:
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read as an HDF5 deployment log ({str(e).splitlines()[0]})") from None
+    if f.attrs.get("format") != LOG_FORMAT:
+        f.close()
+        raise ValueError(f"{path}: attr 'format' is {f.attrs.get('format')!r}, expected {LOG_FORMAT!r} (not a deployment log)")
+    return f
+
+
+def replay(path) -> Iterator[dict[str, np.ndarray]]:
+    """The logged steps in order, each ``{name: value}`` (the names :class:`DeployLoop` writes:
+    ``obs/agentview_image`` uint8 [H, W, 3], ``synth/robot0_eye_in_hand_image``, ``action`` [A],
+    ``pose/T_av_ih`` [4, 4], ``timing/*_ms``, ...). Only complete steps (``steps`` attr)."""
+    with _open_log(path) as f:
+        datasets = _datasets(f)
+        for i in range(int(f.attrs["steps"])):
+            yield {k: ds[i] for k, ds in datasets.items()}
+
+
+def read_meta(path) -> dict:
+    """{"meta", "steps", "stop_reason", "final", "shapes"} of a log."""
+    with _open_log(path) as f:
+        return {"meta": json.loads(f.attrs["meta"]), "steps": int(f.attrs["steps"]), "stop_reason": str(f.attrs["stop_reason"]),
+                "final": json.loads(f.attrs.get("final", "{}")), "shapes": {k: tuple(d.shape[1:]) for k, d in _datasets(f).items()}}
+
+
+def summarize_log(path) -> dict:
+    """Counts and mean timings of a log (what ``python -m synih.deploy replay`` prints)."""
+    info = read_meta(path)
+    n = info["steps"]
+    with _open_log(path) as f:
+        get = lambda k: f[k][:n] if k in f else np.zeros(0)  # noqa: E731
+        timings = {k: float(np.mean(get(f"timing/{k}"))) if n else float("nan") for k in TIMINGS}
+        return {"steps": n, "queries": int(get("queried").sum()), "synthesized": int(get("synth/valid").sum()),
+                "overruns": int(get("timing/overrun").sum()), "stop_reason": info["stop_reason"], "final": info["final"],
+                "mean_ms": timings, "shapes": info["shapes"]}
+
+
+def write_frames(log_path, out_png, every: int = 1, max_columns: int = 16) -> Path:
+    """PNG grid of a log: columns are steps (every ``every``-th, at most ``max_columns``), rows
+    the agent view, the synthesized in-hand view (black where not synthesized) and, if logged,
+    the real in-hand view. Written atomically."""
+    from PIL import Image
+
+    if every < 1 or max_columns < 1:
+        raise ValueError(f"write_frames: every={every}, max_columns={max_columns}: expected >= 1")
+    rows_keys = ["obs/agentview_image", "synth/robot0_eye_in_hand_image", "obs/robot0_eye_in_hand_image"]
+    with _open_log(log_path) as f:
+        n = int(f.attrs["steps"])
+        if n == 0:
+            raise ValueError(f"{log_path}: the log has no steps")
+        idx = list(range(0, n, every))[:max_columns]
+        rows = [np.concatenate([f[k][i] for i in idx], axis=1) for k in rows_keys if k in f]
+    width = max(r.shape[1] for r in rows)
+    grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp.png")
+    Image.fromarray(grid).save(tmp)
+    os.replace(tmp, out)
+    return out
+
+
+# ------------------------------------------------------------------------------ loop
+@dataclass
+class DeploySummary:
+    """What a run did. ``stop_reason``: "steps", "done", "interrupted" or "error: <exception>"."""
+
+    steps: int
+    queries: int
+    synthesized: int
+    overruns: int
+    sleeps: int
+    stop_reason: str
+    mean_ms: dict[str, float]
+    log_path: str
+
+
+class DeployLoop:
+    """NVS -> policy on a :class:`Robot` at ``rate_hz`` with action chunking; see the module docstring.
+
+    policy: a ``VisuomotorPolicy`` (put in eval mode). nvs: the ``NVSModule`` writing
+    keys.IH_IMAGE, required iff the policy reads the in-hand view. rig: the calibration.
+    rate_hz None: no rate limit (a simulator). ``seed`` seeds the policy's sampling noise.
+    Use :meth:`run`, or :meth:`step` inside ``with loop:`` (the same cleanup on exit).
+    """
+
+    def __init__(self, robot: Robot, policy: VisuomotorPolicy, rig: CameraRig, log_path, nvs: NVSModule | None = None, *,
+                 rate_hz: float | None = 20.0, seed: int = 0, meta: dict | None = None,
+                 rate_limiter: RateLimiter | None = None):
+        if not isinstance(robot, Robot):
+            raise TypeError(f"DeployLoop: robot {type(robot).__name__} lacks observe/act/close (the synih.robot.Robot protocol)")
+        if not isinstance(policy, VisuomotorPolicy):
+            raise TypeError(f"DeployLoop: expected a VisuomotorPolicy, got {type(policy).__name__}")
+        if not isinstance(rig, CameraRig):
+            raise TypeError(f"DeployLoop: rig must be a synih.robot.CameraRig, got {type(rig).__name__}")
+        cfg = policy.config
+        self.reads_ih = keys.IH_IMAGE in cfg.image_keys
+        if self.reads_ih and nvs is None:
+            raise ValueError(f"DeployLoop: the policy reads {keys.IH_IMAGE} (cameras {cfg.cameras}) but nvs=None; "
+                             "pass the NVSModule that synthesizes it")
+        if nvs is not None:
+            if not self.reads_ih:
+                raise ValueError(f"DeployLoop: nvs given but the policy reads only {cfg.image_keys}")
+            if not isinstance(nvs, NVSModule) or nvs.out_keys != [keys.IH_IMAGE]:
+                raise ValueError(f"DeployLoop: nvs must be an NVSModule writing {keys.IH_IMAGE}")
+            if nvs.out_hw not in (None, tuple(cfg.image_size)):
+                raise ValueError(f"DeployLoop: nvs.out_hw={nvs.out_hw}, expected None or the policy's image_size {tuple(cfg.image_size)}")
+        self.robot, self.policy, self.rig, self.nvs = robot, policy.eval(), rig, nvs
+        self.actor = PolicyActor(self.policy, seed=seed)
+        self.rate = rate_limiter if rate_limiter is not None else (RateLimiter(rate_hz) if rate_hz else None)
+        self.history: deque = deque(maxlen=cfg.obs_horizon)
+        self.queue: deque = deque()
+        self.t = self.queries = self.synthesized = 0
+        self._sums = dict.fromkeys(TIMINGS, 0.0)
+        self._t_start = time.perf_counter()
+        self.closed, self.stop_reason, self.final = False, None, {}
+        meta = {**(meta or {}), "policy": cfg.to_dict(), "nvs": None if nvs is None else nvs.model.config.to_dict(),
+                "rig": rig.to_dict(), "rate_hz": rate_hz if rate_limiter is None else 1.0 / rate_limiter.period, "seed": seed,
+                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        self.log = DeployLog(log_path, meta)
+
+    # -------------------------------------------------------------------------- one step
+    def observation_td(self, obs: Observation) -> TensorDict:
+        """The env-shaped tensordict (batch []) of one observation: AV image at the policy's size
+        (uint8 [3, H, W]), proprio, keys.T_AV_IH (float32 [4, 4]) and the AV fovy [1]."""
+        av = resize_image(obs.av_image, self.policy.config.image_size)
+        return TensorDict({
+            keys.AV_IMAGE: torch.from_numpy(np.ascontiguousarray(av)).permute(2, 0, 1).contiguous(),
+            keys.EEF_POS: torch.as_tensor(obs.eef_pos, dtype=torch.float32),
+            keys.EEF_QUAT: torch.as_tensor(obs.eef_quat, dtype=torch.float32),
+            keys.GRIPPER_QPOS: torch.as_tensor(obs.gripper_qpos, dtype=torch.float32),
+            keys.T_AV_IH: torch.as_tensor(self.rig.T_av_ih(obs.T_w_gripper), dtype=torch.float32),
+            FOVY_AV: torch.tensor([self.rig.av_fovy], dtype=torch.float32),
+        }, batch_size=[])
+
+    def _query(self) -> np.ndarray:
+        frames, h = list(self.history), self.policy.config.obs_horizon
+        frames = [frames[0]] * (h - len(frames)) + frames  # "same" padding at the start, like CatFrames
+        obs = TensorDict({k: torch.stack([f.get(k) for f in frames]) for k in self.actor.in_keys}, batch_size=[])
+        chunk = self.actor(obs).get(keys.ACTION_CHUNK)
+        return chunk.detach().cpu().numpy().astype(np.float32)
+
+    def step(self) -> bool:
+        """One control step: observe, (synthesize, query), act, wait for the rate, log.
+        Returns False (and sends nothing) when the robot reports ``done``."""
+        if self.closed:
+            raise RuntimeError("DeployLoop.step: the loop is closed")
+        if self.rate is not None and self.t == 0:
+            self.rate.start()
+        t0 = time.perf_counter()
+        obs = self.robot.observe()
+        if not isinstance(obs, Observation):
+            raise TypeError(f"DeployLoop: robot.observe() returned {type(obs).__name__}, expected synih.robot.Observation")
+        if obs.done:
+            self.stop_reason, self.final = "done", dict(obs.info)
+            return False
+        td = self.observation_td(obs)
+        t1 = time.perf_counter()
+        in_history = len(self.queue) < self.policy.config.obs_horizon  # the next query reads this frame
+        synthesized = in_history and self.reads_ih
+        if synthesized:
+            self.nvs(td)
+        t2 = time.perf_counter()
+        if in_history:
+            self.history.append(td)
+        queried = not self.queue
+        if queried:
+            self.queue.extend(self._query())
+        t3 = time.perf_counter()
+        action = self.queue.popleft()
+        self.robot.act(action[None])
+        t4 = time.perf_counter()
+        slack = self.rate.wait() if self.rate is not None else float("inf")
+        if slack < 0 and self.rate.overruns == 1:
+            logger.warning("control step %d overran its %.1f ms period by %.1f ms (further overruns are counted in the log)",
+                        self.t, 1e3 * self.rate.period, -1e3 * slack)
+        ms = dict(zip(TIMINGS, (1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0))))
+        hw = tuple(self.policy.config.image_size)
+        ih = td.get(keys.IH_IMAGE).permute(1, 2, 0).numpy() if synthesized else np.zeros((*hw, 3), np.uint8)
+        row = {
+            "step": self.t, "time": t0 - self._t_start, "obs/timestamp": obs.timestamp,
+            "obs/agentview_image": td.get(keys.AV_IMAGE).permute(1, 2, 0).numpy(),
+            "synth/robot0_eye_in_hand_image": ih, "synth/valid": synthesized,
+            "obs/robot0_eef_pos": obs.eef_pos, "obs/robot0_eef_quat": obs.eef_quat, "obs/robot0_gripper_qpos": obs.gripper_qpos,
+            "pose/T_w_gripper": obs.T_w_gripper, "pose/T_av_ih": self.rig.T_av_ih(obs.T_w_gripper),
+            "action": action, "queried": queried,
+            **{f"timing/{k}": v for k, v in ms.items()},
+            "timing/slack_ms": 1e3 * slack if math.isfinite(slack) else 0.0, "timing/overrun": slack < 0,
+            **{f"info/{k}": float(v) for k, v in obs.info.items()},
+        }
+        if obs.ih_image is not None:
+            row["obs/robot0_eye_in_hand_image"] = resize_image(obs.ih_image, hw)
+        self.log.append(row)
+        for k in TIMINGS:
+            self._sums[k] += ms[k]
+        self.t += 1
+        self.queries += int(queried)
+        self.synthesized += int(synthesized)
+        return True
+
+    # -------------------------------------------------------------------------- lifecycle
+    def close(self, stop_reason: str | None = None) -> None:
+        """Close the robot, then the log (even if closing the robot raises); idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        self.stop_reason = stop_reason or self.stop_reason or "closed"
+        try:
+            self.robot.close()
+        finally:
+            self.log.close(self.stop_reason, self.final)
+
+    def __enter__(self) -> "DeployLoop":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is KeyboardInterrupt:
+            reason = "interrupted"
+        elif exc_type is not None:
+            reason = f"error: {exc_type.__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        else:
+            reason = None
+        self.close(reason)
+        return exc_type is KeyboardInterrupt  # Ctrl-C is a normal way to stop; other errors propagate
+
+    def run(self, max_steps: int) -> DeploySummary:
+        """Step until ``max_steps``, ``done``, Ctrl-C or an exception (re-raised); always closes."""
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"DeployLoop.run: max_steps={max_steps!r}, expected a positive int")
+        with self:
+            while self.t < max_steps and self.step():
+                pass
+            if self.stop_reason is None:
+                self.stop_reason = "steps"
+        return self.summary()
+
+    def summary(self) -> DeploySummary:
+        return DeploySummary(
+            steps=self.t, queries=self.queries, synthesized=self.synthesized,
+            overruns=self.rate.overruns if self.rate else 0, sleeps=self.rate.sleeps if self.rate else 0,
+            stop_reason=self.stop_reason or "running", mean_ms={k: v / max(self.t, 1) for k, v in self._sums.items()},
+            log_path=str(self.log.path),
+        )
+
+
+def rig_from_demos(calib_path, demos_path) -> CameraRig:
+    """The deployment calibration of a recorded task: T_gripper->IH from the calibration file,
+    T_W->AV and the agent-view fovy from the imported demonstrations (their first frame), so the
+    loop conditions NVS exactly as in training. The agent-view camera must not have moved since."""
+    from synih.data.calibration import load_calibration
+    from synih.data.hdf5 import open_dataset
+
+    calib = load_calibration(calib_path)
+    with open_dataset(demos_path) as reader:
+        td = reader.tensordict(reader.demos[0])[0]
+    return CameraRig(calib.T_gripper_ih, td.get(keys.extrinsic_key(keys.AGENTVIEW)).double().numpy(),
+                     float(td.get(FOVY_AV).item()))
+
+
+# ------------------------------------------------------------------------------ CLI
+TASK_CONF = Path(__file__).resolve().parents[1] / "conf" / "task"
+
+
+def sim_env_name(task: str) -> str:
+    """robosuite env name of ``task``: a conf/task/<task>.yaml name (lift, can, ...) or an env name."""
+    from synih.envs.robosuite_env import TASKS
+
+    if task in TASKS:
+        return task
+    path = TASK_CONF / f"{task}.yaml"
+    if not path.exists():
+        names = sorted(p.stem for p in TASK_CONF.glob("*.yaml"))
+        raise ValueError(f"--task {task!r}: no {path}; expected one of {names} or a robosuite env in {list(TASKS)}")
+    import yaml
+
+    conf = yaml.safe_load(path.read_text()) or {}
+    env_name = conf.get("task", conf).get("env_name")  # "# @package _global_" files nest under task:
+    if not env_name:
+        raise ValueError(f"--task {task!r}: {path} has no simulator (env_name is null): it is a real-robot task, "
+                         "deploy it with a Robot of your arm (docs/real_robot.md)")
+    return env_name
+
+
+def _run(a) -> int:
+    from synih.envs.robosuite_env import EnvConfig
+    from synih.envs.sim_robot import SimRobot
+    from synih.modules.nvs import load_nvs
+    from synih.modules.policy import load_policy
+
+    torch.set_num_threads(a.threads)
+    device = a.device
+    policy = load_policy(a.policy, device)
+    h, w = policy.config.image_size
+    if h != w:
+        raise ValueError(f"--robot sim renders square images; the policy in {a.policy} expects {h}x{w}")
+    nvs = None
+    if a.nvs:
+        nvs = NVSModule(load_nvs(a.nvs).to(device), num_steps=a.nvs_steps, seed=a.seed)
+    robot = SimRobot(EnvConfig(env_name=sim_env_name(a.task), image_size=h, horizon=a.steps, seed=a.seed),
+                     render_in_hand=a.render_in_hand, seed=a.seed)
+    try:
+        loop = DeployLoop(robot, policy, robot.rig, a.log, nvs, rate_hz=a.rate or None, seed=a.seed,
+                          meta={"robot": "sim", "task": a.task, "policy_dir": str(a.policy), "nvs_dir": str(a.nvs or "")})
+    except BaseException:
+        robot.close()
+        raise
+    s = loop.run(a.steps)
+    print(f"[deploy] {s.steps} steps, {s.queries} policy queries, {s.synthesized} synthesized frames, "
+          f"{s.overruns} overruns / {s.sleeps} sleeps, stop: {s.stop_reason}; final {loop.final} -> {s.log_path}")
+    print("[deploy] mean ms: " + ", ".join(f"{k} {v:.1f}" for k, v in s.mean_ms.items()))
+    return 0
+
+
+def _replay(a) -> int:
+    s = summarize_log(a.log)
+    print(f"{a.log}: {s['steps']} steps, {s['queries']} queries, {s['synthesized']} synthesized, {s['overruns']} overruns, "
+          f"stop: {s['stop_reason']} {s['final'] or ''}")
+    print("mean ms: " + ", ".join(f"{k} {v:.1f}" for k, v in s["mean_ms"].items()))
+    for k, shape in sorted(s["shapes"].items()):
+        print(f"  {k:36s} {list(shape)}")
+    if a.frames:
+        print(f"frames -> {write_frames(a.log, a.frames, every=a.every, max_columns=a.columns)}")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m synih.deploy", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run a policy on a robot and log every step")
+    r.add_argument("--policy", required=True, type=Path, help="policy directory (load_policy)")
+    r.add_argument("--nvs", type=Path, help="NVS model directory (load_nvs); needed by a dual-view policy")
+    r.add_argument("--robot", default="sim", choices=["sim"], help="sim: SimRobot on our robosuite env "
+                   "(a real arm: write a Robot, see docs/real_robot.md)")
+    r.add_argument("--task", default="lift", help="conf/task name or robosuite env name")
+    r.add_argument("--steps", type=int, default=200, help="control steps (the episode horizon)")
+    r.add_argument("--log", required=True, type=Path, help="HDF5 log to write")
+    r.add_argument("--rate", type=float, default=20.0, help="control rate in Hz (0: as fast as possible)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--nvs-steps", type=int, default=None, help="NVS sampling steps (default: the model's config)")
+    r.add_argument("--render-in-hand", action="store_true", help="also log the real in-hand image (never a policy input)")
+    r.add_argument("--device", default="cpu")
+    r.add_argument("--threads", type=int, default=1)
+    q = sub.add_parser("replay", help="summarize a log and optionally write its frames")
+    q.add_argument("log", type=Path)
+    q.add_argument("--frames", type=Path, help="PNG grid: agent view / synthesized / real in-hand per step")
+    q.add_argument("--every", type=int, default=1)
+    q.add_argument("--columns", type=int, default=16)
+    a = p.parse_args(argv)
+    try:
+        return _run(a) if a.cmd == "run" else _replay(a)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["CameraRig", "DeployLog", "DeployLoop", "DeploySummary", "Observation", "RateLimiter", "Robot", "main",
+           "read_meta", "replay", "rig_from_demos", "sim_env_name", "summarize_log", "write_frames"]

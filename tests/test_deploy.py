@@ -1,0 +1,259 @@
+"""The deployment loop end to end on the simulated robot (Lift, av_synih, tiny real models).
+
+Untrained tiny models: the tests check the wiring (chunking, history, calibration chain, log,
+cleanup), not success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from PIL import Image
+from tensordict import TensorDict
+
+from synih import keys
+from synih.data import schema
+from synih.data.hdf5 import DemoWriter, Episode
+from synih.deploy import DeployLoop, RateLimiter, main, read_meta, replay, rig_from_demos, summarize_log
+from synih.envs import EnvConfig, make_env
+from synih.envs.sim_robot import SimRobot
+from synih.modules.checkpoint import save_checkpoint
+from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, save_nvs
+from synih.modules.policy import PolicyConfig, VisuomotorPolicy, cameras_for_views
+from synih.modules.policy_module import PolicyActor
+from synih.robot import CameraRig, Observation
+from synih.rollout import make_eval_env
+
+SIZE = 24
+OBS_H, N_ACT = 2, 4
+
+
+def tiny_policy(views: str = "av_synih") -> VisuomotorPolicy:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(
+        cameras=cameras_for_views(views), image_size=(SIZE, SIZE), action_dim=7, stem_pool=False,
+        obs_horizon=OBS_H, pred_horizon=8, n_action_steps=N_ACT, width=8, feature_dim=16, num_keypoints=8,
+        down_dims=(16, 32), time_embed_dim=16, num_inference_steps=2,
+    )  # fmt: skip
+    policy = VisuomotorPolicy(cfg)
+    policy.action_normalizer.set_range(-torch.ones(7), torch.ones(7))
+    policy.proprio_normalizer.set_range(-torch.ones(9) * 2, torch.ones(9) * 2)
+    return policy.eval()
+
+
+def tiny_nvs_model() -> NVSModel:
+    torch.manual_seed(0)
+    return NVSModel(NVSConfig.preset(
+        "small", image_size=16, unet_channels=(32, 64), unet_attention=(False, True), unet_heads=2,
+        clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2, clip_mlp_dim=64, embed_dim=32,
+        prediction_type="sample", num_inference_steps=1,
+    ))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def models():
+    return tiny_policy(), tiny_nvs_model()
+
+
+def sim_robot(**kw) -> SimRobot:
+    return SimRobot(EnvConfig(env_name="Lift", image_size=SIZE, horizon=200, seed=0), seed=5, **kw)
+
+
+class FailingRobot:
+    """A real SimRobot whose ``act`` raises ``exc`` at call ``fail_at`` (fault injection)."""
+
+    def __init__(self, robot: SimRobot, fail_at: int, exc: BaseException):
+        self.robot, self.fail_at, self.exc, self.acts, self.closes = robot, fail_at, exc, 0, 0
+
+    def observe(self):
+        return self.robot.observe()
+
+    def act(self, actions):
+        if self.acts == self.fail_at:
+            raise self.exc
+        self.acts += 1
+        self.robot.act(actions)
+
+    def close(self):
+        self.closes += 1
+        self.robot.close()
+
+
+def test_loop_runs_av_synih_on_sim_robot_and_its_log_replays(tmp_path, models):
+    policy, nvs_model = models
+    robot = sim_robot(render_in_hand=True)
+    log_path = tmp_path / "run.h5"
+    loop = DeployLoop(robot, policy, robot.rig, log_path, NVSModule(nvs_model, num_steps=1, seed=0), rate_hz=None,
+                      meta={"task": "lift"})
+    steps, env_T, env_av, states = 10, [], [], []
+    with loop:
+        for _ in range(steps):
+            env_T.append(robot.state.get(keys.T_AV_IH).double().numpy())
+            env_av.append(robot.state.get(keys.AV_IMAGE).permute(1, 2, 0).numpy())
+            states.append(robot.state.exclude("done", "terminated", "truncated", "reward"))
+            assert loop.step()
+        model_xml = robot.env.model_xml()
+    assert robot.closed and loop.stop_reason == "closed"
+
+    rows = list(replay(log_path))
+    assert len(rows) == steps and [int(r["step"]) for r in rows] == list(range(steps))
+    queried = [t for t, r in enumerate(rows) if r["queried"]]
+    assert queried == [0, 4, 8]  # one policy query per n_action_steps
+    # NVS only on frames the next query reads: the obs_horizon frames before (and at) each query.
+    assert [t for t, r in enumerate(rows) if r["synth/valid"]] == [0, 3, 4, 7, 8]
+    for t, r in enumerate(rows):
+        assert r["obs/agentview_image"].shape == (SIZE, SIZE, 3) and r["obs/agentview_image"].dtype == np.uint8
+        assert np.array_equal(r["obs/agentview_image"], env_av[t])
+        assert r["synth/robot0_eye_in_hand_image"].shape == (SIZE, SIZE, 3)
+        assert r["obs/robot0_eye_in_hand_image"].shape == (SIZE, SIZE, 3)  # real in-hand: log only
+        assert r["action"].shape == (7,) and r["pose/T_w_gripper"].shape == (4, 4)
+        np.testing.assert_allclose(r["pose/T_av_ih"], env_T[t], atol=1e-5)  # the chain == the sim's camera poses
+        assert r["timing/work_ms"] >= r["timing/policy_ms"] >= 0
+    assert rows[5]["synth/robot0_eye_in_hand_image"].max() == 0 and rows[4]["synth/robot0_eye_in_hand_image"].max() > 0
+    assert np.allclose(rows[1]["obs/timestamp"] - rows[0]["obs/timestamp"], 1 / 20)  # sim time, 20 Hz control
+    s = summarize_log(log_path)
+    assert (s["steps"], s["queries"], s["synthesized"]) == (steps, 3, 5)
+    meta = read_meta(log_path)
+    assert meta["meta"]["task"] == "lift" and meta["meta"]["policy"]["n_action_steps"] == N_ACT
+    assert meta["stop_reason"] == "closed"
+
+    # The log replays the policy: the same seed on the logged history reproduces the executed actions.
+    actor = PolicyActor(policy, seed=0)
+    for q in queried:
+        hist = [max(q - OBS_H + 1 + i, 0) for i in range(OBS_H)]
+        td = {keys.AV_IMAGE: [], keys.IH_IMAGE: [], keys.EEF_POS: [], keys.EEF_QUAT: [], keys.GRIPPER_QPOS: []}
+        for i in hist:
+            td[keys.AV_IMAGE].append(torch.from_numpy(rows[i]["obs/agentview_image"]).permute(2, 0, 1))
+            td[keys.IH_IMAGE].append(torch.from_numpy(rows[i]["synth/robot0_eye_in_hand_image"]).permute(2, 0, 1))
+            for k, name in ((keys.EEF_POS, "eef_pos"), (keys.EEF_QUAT, "eef_quat"), (keys.GRIPPER_QPOS, "gripper_qpos")):
+                td[k].append(torch.as_tensor(rows[i][f"obs/robot0_{name}"], dtype=torch.float32))
+        obs = TensorDict({k: torch.stack(v) for k, v in td.items()}, batch_size=[])
+        chunk = actor(obs).get(keys.ACTION_CHUNK).numpy()
+        logged = np.stack([rows[t]["action"] for t in range(q, min(q + N_ACT, steps))])
+        np.testing.assert_allclose(logged, chunk[: len(logged)], atol=1e-6)
+
+    # A recorded task's deployment calibration: T_gripper->IH from the calib file, T_W->AV and
+    # the fovy from the demos (here written from the sim's own frames) == the sim's exact rig.
+    frames = torch.stack(states)
+    n = len(states)
+    ep = Episode(actions=np.zeros((n, 7)), states=np.zeros((n, 3)), rewards=np.zeros(n), dones=np.zeros(n, np.int64),
+                 obs=schema.tensordict_to_obs(frames), model_file=model_xml)
+    with DemoWriter(tmp_path / "demos.hdf5", schema.env_args("Lift")) as writer:
+        writer.add(ep)
+    (tmp_path / "calib.yaml").write_text(yaml.safe_dump({"T_gripper_ih": robot.rig.T_gripper_ih.tolist(),
+                                                         "T_av_ih_t0": env_T[0].tolist()}))
+    rig = rig_from_demos(tmp_path / "calib.yaml", tmp_path / "demos.hdf5")
+    np.testing.assert_allclose(rig.T_w_av, robot.rig.T_w_av, atol=1e-5)
+    np.testing.assert_allclose(rig.T_gripper_ih, robot.rig.T_gripper_ih, atol=1e-12)
+    assert rig.av_fovy == pytest.approx(robot.rig.av_fovy, abs=1e-5)
+    again = CameraRig.from_first_frame(robot.rig.T_gripper_ih, env_T[0], rows[0]["pose/T_w_gripper"], rig.av_fovy)
+    np.testing.assert_allclose(again.T_w_av, robot.rig.T_w_av, atol=1e-5)  # the paper's t0 chain
+
+    out = tmp_path / "frames.png"
+    assert main(["replay", str(log_path), "--frames", str(out), "--every", "2"]) == 0
+    assert Image.open(out).size == (5 * SIZE, 3 * SIZE)  # 5 steps x (AV, synthesized, real in-hand)
+
+
+def test_robot_exception_mid_run_closes_robot_and_leaves_a_readable_log(tmp_path, models):
+    policy, nvs_model = models
+    robot = FailingRobot(sim_robot(), fail_at=3, exc=RuntimeError("arm fault: joint 3 over torque"))
+    loop = DeployLoop(robot, policy, robot.robot.rig, tmp_path / "crash.h5", NVSModule(nvs_model, num_steps=1), rate_hz=None)
+    with pytest.raises(RuntimeError, match="over torque"):
+        loop.run(20)
+    assert robot.closes == 1 and robot.robot.closed
+    info = read_meta(tmp_path / "crash.h5")
+    assert info["steps"] == 3 and info["stop_reason"] == "error: RuntimeError: arm fault: joint 3 over torque"
+    assert len(list(replay(tmp_path / "crash.h5"))) == 3
+
+
+def test_rate_limiter_sleeps_to_the_period_and_counts_overruns():
+    now, slept = [0.0], []
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt
+
+    rate = RateLimiter(20.0, clock=lambda: now[0], sleep=sleep)  # 50 ms period
+    rate.start()
+    for work in (0.02, 0.01, 0.08, 0.03):  # the third step overruns by 30 ms
+        now[0] += work
+        rate.wait()
+    assert (rate.waits, rate.sleeps, rate.overruns) == (4, 3, 1)
+    np.testing.assert_allclose(slept, [0.03, 0.04, 0.02])  # no catch-up burst after the overrun
+    assert rate.max_overrun_s == pytest.approx(0.03)
+    with pytest.raises(ValueError, match="rate_hz"):
+        RateLimiter(0)
+
+
+def test_av_only_loop_sleeps_each_step_and_stops_cleanly_on_ctrl_c(tmp_path, models):
+    now, slept = [0.0], []
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt
+
+    rate = RateLimiter(10.0, clock=lambda: now[0], sleep=sleep)  # work takes no time on this clock
+    robot = sim_robot()
+    policy, nvs_model = models
+    with pytest.raises(ValueError, match="nvs=None"):  # wiring errors come before anything is opened
+        DeployLoop(robot, policy, robot.rig, tmp_path / "x.h5")
+    with pytest.raises(ValueError, match="out_hw"):
+        DeployLoop(robot, policy, robot.rig, tmp_path / "x.h5", NVSModule(nvs_model, out_hw=(8, 8)))
+    with pytest.raises(ValueError, match="reads only"):
+        DeployLoop(robot, tiny_policy("av"), robot.rig, tmp_path / "x.h5", NVSModule(nvs_model))
+    with pytest.raises(TypeError, match="Robot protocol"):
+        DeployLoop(object(), policy, robot.rig, tmp_path / "x.h5")
+    assert not (tmp_path / "x.h5").exists()
+    failing = FailingRobot(robot, fail_at=6, exc=KeyboardInterrupt())  # Ctrl-C while sending the 7th action
+    av_policy = tiny_policy("av")
+    summary = DeployLoop(failing, av_policy, robot.rig, tmp_path / "av.h5", rate_limiter=rate).run(20)
+    assert (summary.steps, summary.sleeps, summary.overruns, summary.synthesized) == (6, 6, 0, 0)
+    np.testing.assert_allclose(slept, [0.1] * 6)
+    assert summary.stop_reason == "interrupted" and failing.closes == 1 and robot.closed
+    info = read_meta(tmp_path / "av.h5")
+    assert info["stop_reason"] == "interrupted" and info["steps"] == 6 and info["meta"]["rate_hz"] == pytest.approx(10.0)
+
+    # The same actions as the evaluation rollout (TorchRL env + CatFrames + MultiAction) from the
+    # same initial state and noise seed: the loop chunks and stacks history exactly like it.
+    env = make_eval_env(av_policy, make_env(dataclasses.replace(robot.env.config)))
+    try:
+        env.set_seed(5)
+        rollout = env.rollout(2, PolicyActor(av_policy, seed=0))
+    finally:
+        env.close()
+    logged = np.stack([r["action"] for r in replay(tmp_path / "av.h5")])
+    np.testing.assert_allclose(logged, rollout.get(keys.ACTION_CHUNK).reshape(-1, 7)[:6].numpy(), atol=1e-5)
+
+
+def test_cli_run_on_the_sim_robot(tmp_path, models, capsys):
+    policy, nvs_model = models
+    save_checkpoint(tmp_path / "policy", policy, policy.config.to_dict())
+    save_nvs(tmp_path / "nvs", nvs_model)
+    log_path = tmp_path / "cli.h5"
+    args = ["run", "--policy", str(tmp_path / "policy"), "--nvs", str(tmp_path / "nvs"), "--robot", "sim",
+            "--task", "lift", "--steps", "5", "--log", str(log_path), "--rate", "0"]
+    assert main(args) == 0
+    assert "5 steps, 2 policy queries" in capsys.readouterr().out
+    assert summarize_log(log_path)["steps"] == 5
+    assert main(["run", *args[1:8], "strawberry", *args[9:]]) == 2
+    assert "real-robot task" in capsys.readouterr().err
+
+
+def test_observation_validates_what_a_robot_returns():
+    img, quat = np.zeros((4, 4, 3), np.uint8), np.r_[0, 0, 0, 1.0]
+    with pytest.raises(ValueError, match="Observation.av_image: expected uint8"):
+        Observation(img.astype(float), np.zeros(3), quat, np.zeros(2), np.eye(4), 0.0)
+    with pytest.raises(ValueError, match="Observation.gripper_qpos: expected finite float \\[2\\]"):
+        Observation(img, np.zeros(3), quat, np.zeros(1), np.eye(4), 0.0)
+    with pytest.raises(ValueError, match="T_w_gripper"):
+        Observation(img, np.zeros(3), quat, np.zeros(2), 2 * np.eye(4), 0.0)
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 deg about z
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    obs = Observation.from_gripper_pose(img, T, [0.02, -0.02], 1.5)
+    np.testing.assert_allclose(obs.eef_pos, [0.1, 0.2, 0.3])
+    np.testing.assert_allclose(obs.eef_quat, [0, 0, np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12)

@@ -18,6 +18,20 @@ train:
   val_steps: 50
   val_guidance: 3.0
 sampler:
-  name: ddim
+  name: ddim             # ddim | dpm | student (the few-step student distilled from this model, nvs.distill)
   num_steps: 50
   guidance_scale: 3.0
+  guidance_steps: null   # CFG only on the first k steps (int) or this fraction of them (float); null: all
+  amp: auto              # none | bf16 | fp16 | auto: the device's fast low precision, kept only if it matches fp32
+  attention: sdpa        # sdpa (diffusers' default: torch scaled_dot_product_attention) | eager
+  compile: false         # torch.compile the UNet: true, or a mode ("reduce-overhead" = CUDA graphs on a GPU)
+distill:                 # synih.training.nvs_distill.DistillConfig (python train.py stage=distill), GPU sizes
+  student_steps: 4
+  teacher_steps: 50
+  teacher_guidance: 3.0
+  num_pairs: 4096
+  teacher_batch_size: 32
+  num_steps: 5000
+  batch_size: 16
+  lr: 1.0e-5
+  val_frames: 64

@@ -136,7 +136,7 @@ def main() -> None:
             cams = keys.CAMERAS if v != "av" else (keys.AGENTVIEW,)
             env_cfg = EnvConfig("Lift", image_size=a.image_size, render_cameras=cams, seed=0)
             t1 = time.perf_counter()
-            ok = evaluate_policy(policy_dir, env_cfg, list(range(a.eval_seeds)), a.repeats, a.max_steps)
+            ok = evaluate_policy(policy_dir, env_cfg, list(range(a.eval_seeds)), a.repeats, a.max_steps).success
             row.update(success=ok.tolist(), rate=float(ok.mean()), eval_s=time.perf_counter() - t1)
             print(f"[{v}] success {int(ok.sum())}/{ok.size} per seed {ok[:, 0].tolist()}", flush=True)
         rows.append(row)

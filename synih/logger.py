@@ -1,8 +1,10 @@
 """Experiment logging through TorchRL's loggers: W&B (offline by default), CSV, or none.
 
 The trainers take a plain ``logger(values: dict, step: int)`` callable; :class:`RunLogger` is
-that callable, and with ``total_steps`` it also drives a tqdm progress bar (step, latest losses). Scalars go to ``log_metrics``; a uint8 HWC numpy array (an image grid) becomes a
-W&B image, or a PNG under the run directory for the CSV logger.
+that callable, and with ``total_steps`` it also drives a tqdm progress bar (step, latest
+losses). Scalars go to ``log_metrics``; a uint8 HWC numpy array (an image grid) becomes a W&B
+image, or a PNG under the run directory for the CSV logger. ``table``, ``image`` (also from a
+file) and ``video`` (an mp4 file) log the evaluation's results.
 """
 
 from __future__ import annotations
@@ -54,18 +56,28 @@ class RunLogger:
             if isinstance(v, np.ndarray) and v.ndim == 3:
                 self.image(k, v, step)
 
-    def image(self, name: str, image: np.ndarray, step: int | None = None) -> None:
-        """Log a uint8 HWC image (W&B image, or a PNG beside the CSV files)."""
+    def image(self, name: str, image: np.ndarray | str | Path, step: int | None = None) -> None:
+        """Log a uint8 HWC image or an image file (W&B image; the CSV logger saves arrays as PNG
+        beside its files, a file is already on disk)."""
         if self.kind == "wandb":
             import wandb
 
-            self._backend.experiment.log({name: wandb.Image(image)}, step=step)
-        elif self.kind == "csv":
+            data = str(image) if isinstance(image, (str, Path)) else image
+            self._backend.experiment.log({name: wandb.Image(data)}, step=step)
+        elif self.kind == "csv" and isinstance(image, np.ndarray):
             from PIL import Image
 
             path = self.run_dir / "csv" / "images" / f"{name.replace('/', '_')}_{step or 0}.png"
             path.parent.mkdir(parents=True, exist_ok=True)
             Image.fromarray(image).save(path)
+
+    def video(self, name: str, path: str | Path) -> None:
+        """Log an mp4 file as a W&B video (wandb reads the file itself: no moviepy needed); for
+        the CSV logger the file on disk is the record."""
+        if self.kind == "wandb":
+            import wandb
+
+            self._backend.experiment.log({name: wandb.Video(str(path), format="mp4")})
 
     def table(self, name: str, columns: list[str], rows: list[list[Any]]) -> None:
         if self.kind == "wandb":

@@ -1,37 +1,53 @@
 """Closed-loop evaluation of a trained policy: success per (seed, repeat) on a TorchRL env.
 
-The env is ``TransformedEnv(base, Compose(in-hand source?, obs_history_transforms, chunk_executor))``
-with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after the other) or a
-``ParallelEnv`` running one trial per worker. A trial is defined the same way on both paths, so
-its result does not depend on ``workers``:
+The env is ``TransformedEnv(base, Compose(in-hand source?, frame recorder?, obs_history_transforms,
+chunk_executor))`` with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after
+the other) or one ``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
+A trial is defined the same way on both paths, so its result does not depend on ``workers``:
 
-- the env is built from ``env_config`` (its ``seed`` fixes the model, e.g. object sizes), with
-  ``horizon = max_steps``, then ``set_seed(seed)`` and one reset: the seed fixes the initial state;
+- every env is built from the same ``env_config`` (its ``seed`` fixes the model, e.g. object
+  sizes) with ``horizon = max_steps``; before the trial's reset the env is reseeded with the
+  trial's ``seed`` (``set_seed``, per worker on the parallel path): the seed fixes the initial
+  state, whatever the env ran before;
 - the actor's noise generator is seeded with ``trial_seed(seed, repeat)``: repeats of a seed
   start from the same state and differ only in the policy's sampling noise.
 
-A trial succeeds if the env reports ``terminated`` (= task success) before ``max_steps`` env steps.
+A trial succeeds if the env reports ``terminated`` (= task success) before ``max_steps`` env
+steps. A worker process that dies (crash, OOM kill) makes the batched step/reset raise: the
+ParallelEnv is rebuilt and the batch re-run, up to ``retries`` times; after that its trials are
+recorded as errors (masked in ``Evaluation.success``), never as failures.
+
+Videos: the first ``videos`` trials run on an env of their own that also renders the real
+in-hand camera (under ``keys.IH_IMAGE_GT`` where the policy does not read the rendered image:
+never a policy input); every env step's agent view | real in-hand | synthesized in-hand is written
+to ``video_dir/seed<S>_repeat<R>.mp4``. Only these trials pay for the extra camera.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
-from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs.transforms import Compose, RenameTransform, Transform
 
 from synih import keys
 from synih.envs import EnvConfig, make_env
 from synih.modules.policy import VisuomotorPolicy, load_policy
 from synih.modules.policy_module import PolicyActor, chunk_executor, obs_history_transforms
+from synih.video import FrameRecorder, write_mp4
+
+log = logging.getLogger("synih")
+
+EnvFn = Callable[[EnvConfig], EnvBase]
 
 
 def trial_seed(seed: int, repeat: int) -> int:
@@ -39,12 +55,12 @@ def trial_seed(seed: int, repeat: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(repeat)]).generate_state(1)[0])
 
 
-def seeded_env(config: EnvConfig, seed: int) -> EnvBase:
-    """``make_env(config)`` already seeded with ``seed`` (its next reset is trial ``seed``'s initial
-    state); module level so ``functools.partial`` of it pickles into ParallelEnv workers."""
-    env = make_env(config)
-    env.set_seed(seed)
-    return env
+def real_in_hand_env(env_fn: EnvFn, config: EnvConfig) -> EnvBase:
+    """``env_fn(config)`` rendering the in-hand camera too, its image renamed to
+    ``keys.IH_IMAGE_GT`` so that nothing the policy reads changes (module level: pickles)."""
+    cams = tuple(dict.fromkeys((*config.render_cameras, keys.EYE_IN_HAND)))
+    base = env_fn(dataclasses.replace(config, render_cameras=cams))
+    return TransformedEnv(base, RenameTransform(in_keys=[keys.IH_IMAGE], out_keys=[keys.IH_IMAGE_GT]))
 
 
 class RowActors(TensorDictModuleBase):
@@ -84,24 +100,177 @@ def run_trial(env: EnvBase, actor: PolicyActor, seed: int, repeat: int, queries:
     return env.rollout(queries, actor, break_when_any_done=True)
 
 
+def run_batch(env: TransformedEnv, policy: VisuomotorPolicy, trials: Sequence[tuple[int, int]],
+              queries: int) -> TensorDictBase:
+    """One trial (seed, repeat) per row of an eval env over a ``ParallelEnv`` [B]: reseed each
+    worker, roll out until every row is done (done rows stop stepping) or ``queries`` queries;
+    returns the rollout [B, T]. The env persists across calls: a worker's history does not matter."""
+    base = env.base_env
+    if not isinstance(base, ParallelEnv) or len(trials) != base.num_workers:
+        got = f"{type(base).__name__}" + (f" of {base.num_workers} workers" if isinstance(base, ParallelEnv) else "")
+        raise ValueError(f"run_batch: {len(trials)} trials need an eval env over a ParallelEnv of as many workers, "
+                         f"got {got}")
+    for j, (seed, _) in enumerate(trials):
+        base[j].set_seed(int(seed), static_seed=True)
+    actor = RowActors(policy, [trial_seed(s, r) for s, r in trials])
+    return env.rollout(queries, actor, break_when_any_done=False, break_when_all_done=True)
+
+
+class StepInputWithout(Transform):
+    """Drop ``keys`` from the input of the base env's step (the inverse pass); nothing else.
+
+    Put first, it keeps the history-stacked observations ([*B, obs_horizon, ...]) away from the
+    base env: TorchRL 0.15's batched envs fill the rows a partial step skips (rows done inside an
+    action chunk) from the step's input, and a stacked entry there breaks the history transforms.
+    Skipped rows get zero observations instead; their done flags still come from the input.
+    (``ExcludeTransform(inverse=True)`` would do this, but its reset returns the reset's input.)
+    """
+
+    def __init__(self, keys: Sequence):
+        super().__init__()
+        self.dropped = list(keys)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.exclude(*self.dropped)
+
+
 def make_eval_env(
-    policy: VisuomotorPolicy, base: EnvBase, in_hand_transform_factory: Callable[[], Transform] | None = None
+    policy: VisuomotorPolicy, base: EnvBase, in_hand_transform_factory: Callable[[], Transform] | None = None,
+    recorder: FrameRecorder | None = None,
 ) -> TransformedEnv:
-    """The policy's env: optional in-hand source, observation history, chunk execution.
+    """The policy's env: optional in-hand source, optional frame recorder, observation history,
+    chunk execution (the recorder sits before it, so it sees every env step).
 
     Checks that the env provides every key the policy reads (e.g. the in-hand image: rendered,
     or written by the transform) and raises a one-line ValueError naming the missing ones.
     """
-    parts = [in_hand_transform_factory()] if in_hand_transform_factory is not None else []
-    env = TransformedEnv(base, Compose(*parts, obs_history_transforms(policy.config), chunk_executor()))
+    parts = [StepInputWithout(PolicyActor(policy).in_keys)]
+    parts += [in_hand_transform_factory()] if in_hand_transform_factory is not None else []
+    parts += [recorder] if recorder is not None else []
+    # a TransformedEnv base (e.g. real_in_hand_env) is unwrapped: its transforms run first
+    env = TransformedEnv(base, Compose(*parts, obs_history_transforms(policy.config), chunk_executor()), auto_unwrap=True)
     have = set(env.observation_spec.keys(include_nested=True, leaves_only=True))
     missing = [k for k in PolicyActor(policy).in_keys if k not in have]
+    if recorder is not None:
+        missing += [k for k in recorder.in_keys if k not in have]
     if missing:
         raise ValueError(
-            f"evaluation env: the policy reads {missing}, which the env does not provide "
+            f"evaluation env: the policy or the video reads {missing}, which the env does not provide "
             "(render the in-hand camera or pass in_hand_transform_factory)"
         )
     return env
+
+
+class TrialError(NamedTuple):
+    """A trial that could not be run (its worker kept dying): never counted as a failure."""
+
+    seed: int
+    repeat: int
+    message: str
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """What :func:`evaluate_policy` returns.
+
+    success: int64 masked array [num_seeds, repeats], 1/0 per trial, masked where the trial
+    errored (``success.mean()`` and friends skip those); errors: one ``TrialError`` per masked
+    trial; videos: the mp4 files written.
+    """
+
+    success: np.ma.MaskedArray
+    errors: list[TrialError]
+    videos: list[Path]
+
+
+class _Runner:
+    """Runs trials on one eval env: in-process (``workers=1``, one trial per batch) or one
+    ``ParallelEnv`` of ``workers`` kept across batches (a short batch is padded with copies of
+    its first trial, whose results are dropped). ``close`` after a worker crash; the next batch
+    rebuilds the env."""
+
+    def __init__(self, policy, base_fn: Callable[[], EnvBase], in_hand_factory, workers: int, queries: int,
+                 panels: Sequence | None = None):
+        self.policy, self.base_fn, self.in_hand_factory = policy, base_fn, in_hand_factory
+        self.workers, self.queries, self.panels = workers, queries, panels
+        self.env, self.recorder, self._procs = None, None, []
+
+    def _build(self) -> None:
+        parallel = self.workers > 1
+        base = ParallelEnv(self.workers, self.base_fn, mp_start_method="spawn") if parallel else self.base_fn()
+        self.recorder = FrameRecorder(self.panels) if self.panels else None
+        self.env = make_eval_env(self.policy, base, self.in_hand_factory, self.recorder)
+        if parallel:  # started after the transforms are attached, as a first reset would
+            base.start()
+            self._procs = list(base._workers)  # the worker processes, to tell a crash from a bug
+
+    def run(self, batch: Sequence[tuple[int, int]]) -> tuple[list[bool], list[list[np.ndarray]]]:
+        """Success and recorded frames of each (seed, repeat) of ``batch`` (<= workers trials)."""
+        if self.env is None:
+            self._build()
+        if self.workers == 1:
+            (seed, repeat), = batch
+            ok = [bool(first_episode_success(run_trial(self.env, PolicyActor(self.policy), seed, repeat, self.queries)))]
+        else:
+            rows = [*batch, *[batch[0]] * (self.workers - len(batch))]
+            ok = first_episode_success(run_batch(self.env, self.policy, rows, self.queries)).tolist()[: len(batch)]
+        frames = self.recorder.frames[: len(batch)] if self.recorder is not None else [[] for _ in batch]
+        return ok, frames
+
+    def crashed(self) -> bool:
+        """Whether a worker process of the current env has died."""
+        def dead(p) -> bool:
+            try:
+                return not p.is_alive()
+            except ValueError:  # torchrl closed the process object after seeing it dead
+                return True
+
+        return any(dead(p) for p in self._procs)
+
+    def close(self) -> None:
+        if self.env is None:
+            return
+        try:
+            self.env.close(raise_if_closed=False)
+        except Exception:
+            if not self.crashed():
+                raise
+            self.env.base_env.is_closed = True  # torchrl's shutdown refuses a dead worker: end them here
+        for p in self._procs:
+            try:
+                if p.is_alive():
+                    p.kill()
+                p.join(timeout=5)
+            except ValueError:
+                pass  # already closed
+        self.env, self.recorder, self._procs = None, None, []
+
+
+def _run_trials(runner: _Runner, trials, retries: int, on_done) -> list[TrialError]:
+    """Run ``trials`` [(seed, repeat)] in batches of ``runner.workers``; a batch whose worker dies
+    is re-run on a rebuilt env up to ``retries`` times, then reported as errors."""
+    errors = []
+    try:
+        for start in range(0, len(trials), runner.workers):
+            batch = trials[start : start + runner.workers]
+            for attempt in range(retries + 1):
+                try:
+                    ok, frames = runner.run(batch)
+                except Exception as err:
+                    if not runner.crashed():
+                        raise
+                    message = f"eval worker died ({type(err).__name__}: {err}), attempt {attempt + 1} of {retries + 1}"
+                    log.warning("trials %s: %s", batch, message)
+                    runner.close()
+                    continue
+                for trial, o, f in zip(batch, ok, frames):
+                    on_done(trial, o, f)
+                break
+            else:
+                errors += [TrialError(s, r, message) for s, r in batch]
+    finally:
+        runner.close()
+    return errors
 
 
 def _as_policy(policy_dir_or_policy) -> VisuomotorPolicy:
@@ -112,7 +281,8 @@ def _as_policy(policy_dir_or_policy) -> VisuomotorPolicy:
     raise TypeError(f"evaluate_policy: expected a VisuomotorPolicy or a policy directory, got {type(policy_dir_or_policy).__name__}")
 
 
-def _check_args(policy: VisuomotorPolicy, env_config: EnvConfig, seeds, repeats: int, max_steps: int, workers: int) -> None:
+def _check_args(policy: VisuomotorPolicy, env_config: EnvConfig, seeds, repeats, max_steps, workers, videos, retries,
+                video_dir) -> None:
     if not isinstance(env_config, EnvConfig):
         raise TypeError(f"evaluate_policy: env_config must be an EnvConfig, got {type(env_config).__name__}")
     if tuple(policy.config.image_size) != (env_config.image_size, env_config.image_size):
@@ -121,9 +291,12 @@ def _check_args(policy: VisuomotorPolicy, env_config: EnvConfig, seeds, repeats:
         )
     if not seeds or any(not isinstance(s, (int, np.integer)) or s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
         raise ValueError(f"evaluate_policy: seeds={list(seeds)}: expected distinct non-negative ints")
-    for name, value in (("repeats", repeats), ("max_steps", max_steps), ("workers", workers)):
-        if value < 1:
-            raise ValueError(f"evaluate_policy: {name}={value}: expected >= 1")
+    for name, value, low in (("repeats", repeats, 1), ("max_steps", max_steps, 1), ("workers", workers, 1),
+                             ("videos", videos, 0), ("retries", retries, 0)):
+        if value < low:
+            raise ValueError(f"evaluate_policy: {name}={value}: expected >= {low}")
+    if videos and video_dir is None:
+        raise ValueError(f"evaluate_policy: videos={videos} needs a video_dir")
 
 
 @torch.no_grad()
@@ -135,39 +308,52 @@ def evaluate_policy(
     max_steps: int = 400,
     in_hand_transform_factory: Callable[[], Transform] | None = None,
     workers: int = 1,
-) -> np.ndarray:
-    """Success (0/1) of each trial, int64 [len(seeds), repeats] (see the module docstring).
+    *,
+    videos: int = 0,
+    video_dir: str | Path | None = None,
+    retries: int = 2,
+    env_fn: EnvFn = make_env,
+) -> Evaluation:
+    """Run every (seed, repeat) trial; see the module docstring for what a trial is.
 
     ``policy_dir_or_policy``: a ``VisuomotorPolicy`` (put in eval mode) or a directory for
     ``load_policy``. ``in_hand_transform_factory``: builds the transform that writes
     ``keys.IH_IMAGE`` (av_synih); without it the env must render the in-hand camera if the
-    policy reads it. ``workers`` > 1: trials run in ``ParallelEnv`` batches of that size.
+    policy reads it. ``workers`` > 1: trials run in batches on one ``ParallelEnv`` of that size.
+    ``videos``: record the first that many trials (in seed, repeat order) into ``video_dir``.
+    ``retries``: re-runs of a batch whose worker died. ``env_fn``: builds the base env from an
+    ``EnvConfig`` (picklable for workers > 1).
     """
     policy = _as_policy(policy_dir_or_policy)
     seeds = [int(s) for s in seeds]
-    _check_args(policy, env_config, seeds, repeats, max_steps, workers)
+    _check_args(policy, env_config, seeds, repeats, max_steps, workers, videos, retries, video_dir)
     config = dataclasses.replace(env_config, horizon=max_steps)
     queries = math.ceil(max_steps / policy.config.n_action_steps)
-    trials = [(i, s, r) for i, s in enumerate(seeds) for r in range(repeats)]
-    success = np.zeros((len(seeds), repeats), dtype=np.int64)
-    if workers == 1:
-        env = make_eval_env(policy, make_env(config), in_hand_transform_factory)
-        try:
-            actor = PolicyActor(policy)
-            for i, s, r in trials:
-                success[i, r] = int(first_episode_success(run_trial(env, actor, s, r, queries)))
-        finally:
-            env.close(raise_if_closed=False)
-        return success
-    for start in range(0, len(trials), workers):
-        batch = trials[start : start + workers]
-        base = ParallelEnv(len(batch), [functools.partial(seeded_env, config, s) for _, s, _ in batch], mp_start_method="spawn")
-        env = make_eval_env(policy, base, in_hand_transform_factory)
-        try:
-            actor = RowActors(policy, [trial_seed(s, r) for _, s, r in batch])
-            rollout = env.rollout(queries, actor, break_when_any_done=False, break_when_all_done=True)
-            for (i, _, r), ok in zip(batch, first_episode_success(rollout).tolist()):
-                success[i, r] = int(ok)
-        finally:
-            env.close(raise_if_closed=False)
-    return success
+    trials = [(s, r) for s in seeds for r in range(repeats)]
+    row = {s: i for i, s in enumerate(seeds)}
+    success = np.ma.masked_all((len(seeds), repeats), dtype=np.int64)
+    written: list[Path] = []
+
+    def record(trial, ok, frames):
+        success[row[trial[0]], trial[1]] = int(ok)
+        if frames:
+            path = Path(video_dir) / f"seed{trial[0]}_repeat{trial[1]}.mp4"
+            written.append(write_mp4(path, frames, fps=config.control_freq))
+
+    recorded, rest = trials[:videos], trials[videos:]
+    errors = []
+    if recorded:
+        real_rendered = in_hand_transform_factory is None and keys.EYE_IN_HAND in config.render_cameras
+        panels = [keys.AV_IMAGE, keys.IH_IMAGE if real_rendered else keys.IH_IMAGE_GT]
+        panels += [keys.IH_IMAGE] if in_hand_transform_factory is not None else []
+        if real_rendered:  # av_gtih: the policy's own in-hand image is the real one
+            base_fn = functools.partial(env_fn, config)
+        else:
+            base_fn = functools.partial(real_in_hand_env, env_fn, config)
+        runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels)
+        errors += _run_trials(runner, recorded, retries, record)
+    if rest:
+        runner = _Runner(policy, functools.partial(env_fn, config), in_hand_transform_factory, min(workers, len(rest)),
+                         queries)
+        errors += _run_trials(runner, rest, retries, record)
+    return Evaluation(success=success, errors=errors, videos=written)

@@ -1,6 +1,10 @@
-"""The evaluation protocol on constructed examples: seeds, summary statistics, two-stage counting."""
+"""The evaluation protocol on constructed examples: seeds, summary statistics, two-stage counting,
+errored trials; the sweep report; the Slurm launcher config."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -53,6 +57,41 @@ def test_results_schema_for_av_synih(tmp_path):
         build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av)
 
 
+def test_errored_trials_are_left_out_of_every_rate_and_listed():
+    ma = np.ma.array
+    direct = ma([[1, 0], [1, 1], [0, 1]], mask=[[0, 0], [0, 1], [0, 0]])  # (seed 5, repeat 1) errored
+    av = ma([[0, 1], [0, 0], [1, 0]], mask=[[0, 0], [0, 0], [1, 0]])  # (seed 6, repeat 0) errored
+    s = success_summary(direct)
+    assert s["success"] == [[1, 0], [1, None], [0, 1]] and s["trials"] == 5
+    assert s["success_rate_mean"] == pytest.approx(np.mean([2 / 3, 1 / 2]))  # repeat 1: seeds 4 and 6 only
+    combined, recoveries = two_stage(av, direct)
+    # recoveries at (4, 0), (5, 0), (6, 1); (5, 1): AV fails, the re-run errored -> error;
+    # (6, 0): the AV trial errored -> error, whatever the dual-view trial did
+    assert combined.tolist() == [[1, 1], [1, None], [None, 1]] and recoveries == 3
+    errors = [(5, 1, "worker died")]
+    res = build_results("lift", "av_synih", "fmp", [4, 5, 6], direct, av_only=av, errors=errors,
+                        av_only_errors=[(6, 0, "worker died")], nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 3.0})
+    assert res["errors"] == [{"seed": 5, "repeat": 1, "message": "worker died"}]
+    assert res["protocols"]["two_stage"]["av_only"]["errors"][0]["seed"] == 6
+    assert res["protocols"]["two_stage"]["trials"] == 4
+    json.dumps(res)  # the None entries serialise as null
+    with pytest.raises(ValueError, match="1 errored trials but 0 error records"):
+        build_results("lift", "av", "fmp", [4, 5, 6], direct)
+    with pytest.raises(ValueError, match="seed 4 repeat 0 names no errored trial"):
+        build_results("lift", "av", "fmp", [4, 5, 6], direct, errors=[*errors, (4, 0, "x")])
+    with pytest.raises(ValueError, match="every trial errored"):
+        success_summary(ma([[1]], mask=[[1]]))
+
+
+def test_report_counts_errored_trials_apart_from_the_rate(tmp_path):
+    from synih.report import format_results
+
+    s = np.ma.array([[1, 0], [1, 1]], mask=[[0, 0], [1, 0]])
+    res = build_results("lift", "av", "fmp", [0, 1], s, errors=[(1, 0, "worker died")])
+    table = format_results([res])
+    assert "| lift | 0.75 ± 0.25 (1 err) |" in table and "left out of the rate" in table
+
+
 def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
     from synih.report import main
 
@@ -68,3 +107,28 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].startswith("task,config") and len(rows) == 5
     assert (tmp_path / "results.png").stat().st_size > 1000
+
+
+# --- sweeps on a cluster ----------------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_slurm_launcher_composes_with_one_gpu_per_job_and_overridable_keys():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                                                       "hydra.launcher.timeout_min=90"], return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+    assert launcher.gpus_per_node == 1 and launcher.tasks_per_node == 1 and launcher.nodes == 1
+    assert launcher.partition == "gpu" and launcher.timeout_min == 90
+    assert launcher.cpus_per_task >= 1 and launcher.mem_gb >= 1
+
+
+def test_cli_selects_the_slurm_launcher():
+    # (Hydra refuses --cfg together with --multirun; the launcher config is the same either way)
+    out = subprocess.run([sys.executable, "train.py", "hydra/launcher=slurm", "--cfg", "hydra"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "SlurmLauncher" in out.stdout and "gpus_per_node: 1" in out.stdout

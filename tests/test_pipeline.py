@@ -45,3 +45,30 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     av = json.loads((tmp_path / "run3" / "results.json").read_text())
     assert av["views"] == "av" and av["seeds"] == res["seeds"]
     assert av["success"] == two["av_only"]["success"]  # same seeds, same noise: same trials
+
+
+@pytest.mark.slow
+def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(tmp_path):
+    """`--multirun views=av,av_gtih,av_synih`: the jobs run one after the other in one process and
+    train each model once (AV policy, dual-view policy, NVS), evaluate the same seeds, record a
+    video each; `python -m synih.report` gathers them into one table and chart."""
+    sweep = tmp_path / "sweep"
+    out = subprocess.run([sys.executable, "train.py", "--multirun", "profile=smoke", "logger=none", "threads=1",
+                          "views=av,av_gtih,av_synih", "eval.videos=1", f"data.root={tmp_path / 'data'}",
+                          f"hydra.sweep.dir={sweep}"], cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    log = out.stdout
+    assert log.count("[collect] 3 demos") == 1 and log.count("[nvs] trained") == 1, log
+    assert log.count("[policy] trained") == 2, log  # av, then the dual view shared by av_gtih and av_synih
+    runs = {r["views"]: r for r in (json.loads(p.read_text()) for p in sorted(sweep.glob("*/results.json")))}
+    assert set(runs) == {"av", "av_gtih", "av_synih"}
+    assert len({tuple(r["seeds"]) for r in runs.values()}) == 1
+    assert runs["av_synih"]["protocols"]["two_stage"]["av_only"]["success"] == runs["av"]["success"]
+    assert all(r["errors"] == [] for r in runs.values())
+    assert len(list(sweep.glob("*/videos/seed0_repeat0.mp4"))) == 3
+    report = subprocess.run([sys.executable, "-m", "synih.report", str(sweep)], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300)
+    assert report.returncode == 0, report.stderr[-3000:]
+    header = (sweep / "results.md").read_text().splitlines()[0]
+    assert header == "| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | NVS PSNR / SSIM | NVS ms/frame |"
+    assert (sweep / "results.png").stat().st_size > 1000

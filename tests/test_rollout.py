@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+import os
+import signal
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
 from synih import keys
-from synih.envs import EnvConfig, make_env
+from synih.envs import EnvConfig, RobosuiteEnv, make_env
 from synih.modules.policy import PROPRIO_DIMS, PolicyConfig, VisuomotorPolicy, cameras_for_views
 from synih.modules.policy_module import ACTION_CHUNK, PolicyActor
 from synih.rollout import evaluate_policy, first_episode_success, make_eval_env, run_trial, trial_seed
@@ -35,8 +40,9 @@ def env_config(views: str = "av_gtih") -> EnvConfig:
 
 def test_evaluate_policy_returns_a_seed_by_repeat_array_of_outcomes():
     out = evaluate_policy(tiny_policy(), env_config(), seeds=[0, 3], repeats=2, max_steps=6)
-    assert out.shape == (2, 2) and out.dtype == np.int64
-    assert set(np.unique(out)) <= {0, 1}
+    assert out.success.shape == (2, 2) and out.success.dtype == np.int64
+    assert not np.ma.getmaskarray(out.success).any() and out.errors == [] and out.videos == []
+    assert set(np.unique(out.success.filled(-1))) <= {0, 1}
     with pytest.raises(ValueError, match="image_size"):
         evaluate_policy(tiny_policy(), EnvConfig("Lift", image_size=48), seeds=[0], max_steps=4)
     with pytest.raises(ValueError, match="seeds"):
@@ -124,28 +130,94 @@ def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_
 
 
 @pytest.mark.slow
-def test_parallel_trials_match_sequential_trials_exactly():
-    """workers > 1 (ParallelEnv, one seeded env per trial, one generator per row) = workers = 1."""
+def test_one_parallel_env_reseeded_per_worker_matches_sequential_trials_exactly():
+    """workers > 1: one ParallelEnv for every batch, each worker reseeded per trial, one noise
+    generator per row = workers = 1, whatever the workers ran before (here: the swapped batch)."""
     import dataclasses
     import functools
 
     from torchrl.envs import ParallelEnv
 
-    from synih.rollout import RowActors, seeded_env
+    from synih.rollout import run_batch
 
-    policy, cfg, seeds = tiny_policy(), dataclasses.replace(env_config(), horizon=8), [4, 7]
+    policy, cfg, trials = tiny_policy(), dataclasses.replace(env_config(), horizon=8), [(4, 0), (7, 1)]
     env = make_eval_env(policy, make_env(cfg))
     try:
         actor = PolicyActor(policy)
-        sequential = [run_trial(env, actor, s, 0, queries=2) for s in seeds]
+        sequential = [run_trial(env, actor, s, r, queries=2) for s, r in trials]
     finally:
         env.close()
-    penv = make_eval_env(policy, ParallelEnv(2, [functools.partial(seeded_env, cfg, s) for s in seeds], mp_start_method="spawn"))
+    penv = make_eval_env(policy, ParallelEnv(2, functools.partial(make_env, cfg), mp_start_method="spawn"))
     try:
-        parallel = penv.rollout(2, RowActors(policy, [trial_seed(s, 0) for s in seeds]), break_when_any_done=False)
+        first = run_batch(penv, policy, trials, queries=2)
+        swapped = run_batch(penv, policy, trials[::-1], queries=2)
     finally:
         penv.close()
     for i in range(2):
-        assert torch.equal(parallel[i][ACTION_CHUNK], sequential[i][ACTION_CHUNK])
-        assert torch.equal(parallel[i]["next", keys.AV_IMAGE], sequential[i]["next", keys.AV_IMAGE])
-    assert evaluate_policy(policy, env_config(), seeds=[0, 1, 2], max_steps=4, workers=2).shape == (3, 1)
+        for parallel in (first[i], swapped[1 - i]):
+            assert torch.equal(parallel[ACTION_CHUNK], sequential[i][ACTION_CHUNK])
+            assert torch.equal(parallel["next", keys.AV_IMAGE], sequential[i]["next", keys.AV_IMAGE])
+    assert not torch.equal(first[0][keys.AV_IMAGE], first[1][keys.AV_IMAGE])
+
+
+# --- crashed eval workers -------------------------------------------------------------------------
+# A Lift env whose outcome is known from its seed (odd seeds succeed at their 3rd env step), and
+# whose worker process kills itself (SIGKILL, as the OOM killer would) at the 2nd step of the
+# seeds in `crash_seeds`: every time, or only the first time (`once`, remembered in `marker_dir`).
+
+
+class ScriptedOutcomeLift(RobosuiteEnv):
+    def __init__(self, config, crash_seeds=(), marker_dir=None, once=True):
+        super().__init__(config)
+        self.crash_seeds, self.marker_dir, self.once, self.trial = set(crash_seeds), marker_dir, once, None
+
+    def _set_seed(self, seed):
+        self.trial = seed
+        super()._set_seed(seed)
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        if self.trial in self.crash_seeds and self._elapsed == 2:
+            marker = Path(self.marker_dir) / f"crashed_{self.trial}"
+            if not (self.once and marker.exists()):
+                marker.touch()
+                os.kill(os.getpid(), signal.SIGKILL)
+        if self.trial % 2 == 1 and self._elapsed >= 3:
+            for key in ("terminated", "done"):
+                out[key] = torch.ones_like(out[key])
+        return out
+
+
+def scripted_lift(config, **kw):
+    return ScriptedOutcomeLift(config, **kw)
+
+
+@pytest.mark.slow
+def test_a_killed_worker_is_replaced_and_its_trials_rerun(tmp_path):
+    policy, cfg, seeds = tiny_policy(), env_config(), [0, 1, 2]
+    fn = functools.partial(scripted_lift, crash_seeds={1}, marker_dir=str(tmp_path))
+    # seeds 0, 1 are recorded (on a ParallelEnv of 2 workers), seed 2 runs alone (in-process)
+    out = evaluate_policy(policy, cfg, seeds, max_steps=8, workers=2, env_fn=fn, videos=2, video_dir=tmp_path / "v")
+    assert (tmp_path / "crashed_1").exists()  # the worker running seed 1 was killed mid-trial
+    assert out.errors == [] and not np.ma.getmaskarray(out.success).any()  # every trial present
+    assert out.success.tolist() == [[0], [1], [0]]  # the outcomes of complete rollouts
+    from synih.video import read_mp4
+
+    lengths = [len(read_mp4(p)) for p in out.videos]  # the re-run's frames only, from reset to done
+    assert [p.name for p in out.videos] == ["seed0_repeat0.mp4", "seed1_repeat0.mp4"] and lengths == [8 + 1, 3 + 1]
+    serial = evaluate_policy(policy, cfg, seeds, max_steps=8, env_fn=functools.partial(scripted_lift))
+    assert serial.success.tolist() == out.success.tolist()
+
+
+@pytest.mark.slow
+def test_a_worker_that_keeps_dying_turns_its_trials_into_errors_not_failures(tmp_path):
+    from synih.evaluate import build_results
+
+    fn = functools.partial(scripted_lift, crash_seeds={3}, marker_dir=str(tmp_path), once=False)
+    out = evaluate_policy(tiny_policy(), env_config(), [0, 1, 2, 3], max_steps=8, workers=2, retries=1, env_fn=fn)
+    assert [(e.seed, e.repeat) for e in out.errors] == [(2, 0), (3, 0)]  # the batch of seeds 2, 3
+    assert all("worker died" in e.message and "attempt 2 of 2" in e.message for e in out.errors)
+    assert out.success.tolist() == [[0], [1], [None], [None]]
+    res = build_results("lift", "av_gtih", "fmp", [0, 1, 2, 3], out.success, errors=out.errors)
+    assert res["success"] == [[0], [1], [None], [None]] and res["success_rate_mean"] == 0.5  # over seeds 0, 1
+    assert [(e["seed"], e["repeat"]) for e in res["errors"]] == [(2, 0), (3, 0)]

@@ -15,3 +15,4 @@ eval:
   num_seeds: 50
   repeats: 3
   workers: 8
+  videos: 4

@@ -48,4 +48,5 @@ eval:
   repeats: 2
   max_steps: 16
   workers: 1
+  videos: 0
   nvs_frames: 16

@@ -1,0 +1,124 @@
+"""Rollout videos: the camera panels of each env step side by side, written as mp4 with PyAV.
+
+:class:`FrameRecorder` is an env transform placed before the chunk executor (``MultiAction``), so
+it sees every env step, not only the policy queries. Per env row it keeps one frame
+uint8 [H, W * len(panels), 3] per step of the row's first episode (reset frame included) and
+stops at the row's first ``done``. :func:`write_mp4` encodes such frames (H.264, yuv420p)
+atomically: a reader never sees a partial file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs.transforms import Transform
+
+
+def side_by_side(panels: Sequence[torch.Tensor]) -> np.ndarray:
+    """uint8 [3, H_i, W_i] images -> one uint8 [H, sum W_i', 3] frame; panels whose height differs
+    from the first one's are resized (nearest) to it, keeping their aspect ratio."""
+    if not panels:
+        raise ValueError("side_by_side: expected at least one panel")
+    height = panels[0].shape[-2]
+    out = []
+    for p in panels:
+        if p.dtype != torch.uint8 or p.ndim != 3 or p.shape[0] != 3:
+            raise ValueError(f"side_by_side: expected uint8 [3, H, W] panels, got {p.dtype} {tuple(p.shape)}")
+        if p.shape[-2] != height:
+            width = max(1, round(p.shape[-1] * height / p.shape[-2]))
+            p = F.interpolate(p[None].float(), size=(height, width), mode="nearest")[0].to(torch.uint8)
+        out.append(p)
+    return torch.cat(out, dim=-1).permute(1, 2, 0).contiguous().cpu().numpy()
+
+
+class FrameRecorder(Transform):
+    """Record ``panels`` (uint8 [*B, 3, H, W] observation keys) side by side at every env step.
+
+    ``frames[b]`` is row b's list of frames (see the module docstring); a full reset starts new
+    recordings, a partial reset (``"_reset"`` mask, an auto-reset after done) is ignored. Reads
+    only: no key or spec changes.
+    """
+
+    def __init__(self, panels: Sequence[NestedKey]):
+        panels = list(panels)
+        if not panels:
+            raise ValueError("FrameRecorder: expected at least one panel key")
+        super().__init__(in_keys=panels, out_keys=[])
+        self.frames: list[list[np.ndarray]] = []
+        self._live: list[bool] = []
+
+    def _record(self, td: TensorDictBase) -> None:
+        rows = [td] if td.batch_dims == 0 else list(td.unbind(0))
+        if td.batch_dims > 1:
+            raise ValueError(f"FrameRecorder: expected batch_size [] or [B], got {tuple(td.batch_size)}")
+        for b, row in enumerate(rows):
+            if not self._live[b]:
+                continue
+            missing = [k for k in self.in_keys if k not in row.keys(True, True)]
+            if missing:
+                raise KeyError(f"FrameRecorder: the env step has no {missing} to record")
+            self.frames[b].append(side_by_side([row.get(k) for k in self.in_keys]))
+            done = row.get("done", None)
+            if done is not None and bool(done.any()):
+                self._live[b] = False
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self._live:
+            self._record(next_tensordict)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        partial = tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all())
+        if not partial:
+            rows = 1 if tensordict_reset.batch_dims == 0 else tensordict_reset.shape[0]
+            self.frames, self._live = [[] for _ in range(rows)], [True] * rows
+            self._record(tensordict_reset)
+        return tensordict_reset
+
+
+def write_mp4(path: str | Path, frames: Sequence[np.ndarray] | np.ndarray, fps: int = 20) -> Path:
+    """Encode uint8 [T, H, W, 3] frames as H.264 mp4 at ``path`` (tmp file + rename).
+
+    Odd heights/widths are padded by one black row/column (yuv420p needs even sizes).
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise ValueError(f"write_mp4 {path}: expected uint8 [T, H, W, 3] frames with T >= 1, "
+                         f"got {frames.dtype} {frames.shape}")
+    if int(fps) < 1:
+        raise ValueError(f"write_mp4 {path}: fps={fps}, expected >= 1")
+    import av
+
+    _, h, w, _ = frames.shape
+    frames = np.pad(frames, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with av.open(str(tmp), mode="w", format="mp4") as container:
+            stream = container.add_stream("libx264", rate=int(fps))
+            stream.width, stream.height = frames.shape[2], frames.shape[1]
+            stream.pix_fmt = "yuv420p"
+            stream.options = {"crf": "18"}
+            for frame in frames:
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+            container.mux(stream.encode(None))  # flush the encoder
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def read_mp4(path: str | Path) -> np.ndarray:
+    """Decode an mp4 to uint8 [T, H, W, 3] (RGB), e.g. to check a written video."""
+    import av
+
+    with av.open(str(path)) as container:
+        return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])

@@ -3,7 +3,8 @@
     python -m synih.report multirun/2026-12-13/12-00-00     # -> results.md, results.csv, results.png
 
 Rows are tasks, columns the view configs (AV, AV+GT-IH, AV+Syn-IH; for AV+Syn-IH also the
-paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats.
+paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats; trials that
+errored (a crashed eval worker) are left out of the rate and counted in the cell as ``(N err)``.
 """
 
 from __future__ import annotations
@@ -44,27 +45,43 @@ def _cells(results: list[dict]) -> dict[tuple[str, str], dict]:
             p = r.get("protocols", {}).get(protocol) if protocol != "direct" else r
             if p is None:
                 continue
+            n, repeats = len(r["seeds"]), r.get("repeats") or len(r["success"][0])
             cells[(r["task"], label)] = {"mean": p["success_rate_mean"], "std": p["success_rate_std"],
-                                         "n": len(r["seeds"]), "repeats": r.get("repeats"), "nvs": r.get("nvs")}
+                                         "n": n, "repeats": repeats, "errors": n * repeats - p.get("trials", n * repeats),
+                                         "nvs": r.get("nvs")}
     return cells
+
+
+def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the results table (tasks x view configs, ``mean ± std`` success,
+    NVS metrics), as strings; shared by the Markdown table and the W&B table."""
+    cells = _cells(results)
+    tasks = sorted({t for t, _ in cells})
+    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
+    rows = []
+    for t in tasks:
+        row = [t]
+        for lab in labels:
+            c = cells.get((t, lab))
+            err = f" ({c['errors']} err)" if c and c["errors"] else ""
+            row.append("–" if c is None else f"{c['mean']:.2f} ± {c['std']:.2f}{err}")
+        nvs = next((cells[(t, lab)]["nvs"] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
+        row.append(f"{nvs['psnr']:.2f} dB / {nvs['ssim']:.3f}" if nvs else "–")
+        row.append(f"{nvs['ms_per_frame']:.1f}" if nvs and "ms_per_frame" in nvs else "–")
+        rows.append(row)
+    return ["task", *labels, "NVS PSNR / SSIM", "NVS ms/frame"], rows
 
 
 def format_results(results: list[dict]) -> str:
     """Markdown table: tasks x view configs, ``mean ± std`` success, plus NVS metrics if any."""
-    cells = _cells(results)
-    tasks = sorted({t for t, _ in cells})
-    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
-    lines = ["| task | " + " | ".join(labels) + " | NVS PSNR / SSIM | NVS ms/frame |",
-             "|---|" + "---|" * len(labels) + "---|---|"]
-    for t in tasks:
-        row = [f"{cells[(t, lab)]['mean']:.2f} ± {cells[(t, lab)]['std']:.2f}" if (t, lab) in cells else "–" for lab in labels]
-        nvs = next((cells[(t, lab)]["nvs"] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
-        psnr = f"{nvs['psnr']:.2f} dB / {nvs['ssim']:.3f}" if nvs else "–"
-        ms = f"{nvs['ms_per_frame']:.1f}" if nvs and "ms_per_frame" in nvs else "–"
-        lines.append(f"| {t} | " + " | ".join(row) + f" | {psnr} | {ms} |")
-    n = {(c["n"], c["repeats"]) for c in cells.values()}
+    header, rows = table_rows(results)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    n = {(c["n"], c["repeats"]) for c in _cells(results).values()}
     lines.append("")
     lines.append("success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sorted(n)))
+    if any(c["errors"] for c in _cells(results).values()):
+        lines.append("(N err): trials whose eval worker kept crashing, left out of the rate (see results.json errors)")
     return "\n".join(lines)
 
 
@@ -73,39 +90,67 @@ def write_csv(results: list[dict], path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["task", "config", "success_rate_mean", "success_rate_std", "seeds", "repeats"])
+        w.writerow(["task", "config", "success_rate_mean", "success_rate_std", "seeds", "repeats", "errors"])
         for (t, label), c in sorted(cells.items()):
-            w.writerow([t, label, c["mean"], c["std"], c["n"], c["repeats"]])
+            w.writerow([t, label, c["mean"], c["std"], c["n"], c["repeats"], c["errors"]])
     os.replace(tmp, path)
 
 
 def bar_chart(results: list[dict], path: Path) -> None:
     """The paper's grouped bars: one group per task, one bar per view config, ±1 std error bars."""
+    cells = _cells(results)
+    tasks = sorted({t for t, _ in cells})
+    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
+    grouped_bars(tasks, labels, {k: (c["mean"], c["std"]) for k, c in cells.items()}, path)
+
+
+def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, str], tuple[float, float]],
+                 path: Path, ylabel: str = "success rate", title: str | None = None) -> None:
+    """Grouped bar chart: one group per ``groups`` entry, one bar per ``series`` entry, height and
+    ±1 std error bar from ``values[(group, series)] = (mean, std)`` (missing pairs: no bar)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    cells = _cells(results)
-    tasks = sorted({t for t, _ in cells})
-    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
-    width = 0.8 / max(len(labels), 1)
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(tasks), 3.6))
-    x = np.arange(len(tasks))
-    for i, label in enumerate(labels):
-        means = [cells.get((t, label), {}).get("mean", np.nan) for t in tasks]
-        stds = [cells.get((t, label), {}).get("std", 0.0) for t in tasks]
-        ax.bar(x + (i - (len(labels) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=label)
-    ax.set_xticks(x, tasks)
+    width = 0.8 / max(len(series), 1)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(groups), 3.6))
+    x = np.arange(len(groups))
+    for i, label in enumerate(series):
+        means = [values.get((g, label), (np.nan, 0.0))[0] for g in groups]
+        stds = [values.get((g, label), (np.nan, 0.0))[1] for g in groups]
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=label)
+    ax.set_xticks(x, groups)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate")
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    save_figure(fig, path)
+
+
+def save_figure(fig, path: Path) -> None:
+    """Save a matplotlib figure as PNG atomically (tmp file + rename) and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
     fig.savefig(tmp, dpi=120)
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def log_results(logger, results: dict, chart: Path | None = None, videos=()) -> None:
+    """Log one run's results to a :class:`synih.logger.RunLogger`: the results table, the bar
+    chart PNG and the rollout videos (mp4 files), under ``eval/``."""
+    header, rows = table_rows([results])
+    logger.table("eval/results", header, rows)
+    if chart is not None:
+        logger.image("eval/success", chart)
+    for path in videos:
+        logger.video(f"eval/video/{Path(path).stem}", path)
 
 
 def main(argv=None) -> None:

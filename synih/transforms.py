@@ -4,17 +4,22 @@
 reset it reads the agent-view image, T_AV->IH and the AV fovy and writes the synthesized in-hand
 image under keys.IH_IMAGE (the key the policy reads), declared in the observation spec as uint8
 [*batch, 3, H, W]. A batched env's observations go through the model as one batch; no_grad.
+``PerturbPose`` (issue 10's calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
+per episode before the synthesis transform reads it.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import ModuleTransform
+from torchrl.envs.transforms import ModuleTransform, Transform
 
+from synih import keys
+from synih.geometry import make_se3
 from synih.modules.nvs import NVSModule
 
 
@@ -58,3 +63,73 @@ class SynthesizeInHand(ModuleTransform):
     def ms_per_frame(self) -> float:
         """Mean synthesis latency so far (model + transfers), per frame of the batch."""
         return 1000.0 * self.seconds / max(self.frames, 1)
+
+
+class PerturbPose(Transform):
+    """Right-multiply ``key`` (default keys.T_AV_IH) by a fixed SE(3) error E per episode: T @ E.
+
+    Why right: the in-hand pose comes from the calibration chain T_AV->IH(t) = inv(T_W->AV)
+    @ T_W->gripper(t) @ T_gripper->IH, so a wrong hand-eye calibration T_gripper->IH @ E gives
+    exactly T_AV->IH(t) @ E, an error expressed in the in-hand camera's frame and constant while
+    the gripper moves (left-multiplying would model an error of the agent-view extrinsic).
+
+    E rotates by exactly ``rot_deg`` degrees about a uniformly random unit axis and translates by
+    exactly ``trans_mm`` millimetres (poses are in metres) along a uniformly random direction. A
+    calibration error is constant during an episode, so E is drawn at reset (for each batch row
+    being reset, in row order) from a generator seeded with ``seed`` and applied at every step;
+    axis and direction are drawn whatever the magnitudes, so runs with the same seed differ only
+    in the error's size. ``rot_deg = trans_mm = 0`` is the identity. Apply it before
+    ``SynthesizeInHand``. Reads/writes ``key`` float [*B, 4, 4]; the spec is unchanged.
+    """
+
+    def __init__(self, rot_deg: float, trans_mm: float, seed: int = 0, key=keys.T_AV_IH):
+        for name, value in (("rot_deg", rot_deg), ("trans_mm", trans_mm)):
+            if not math.isfinite(value) or value < 0:
+                raise ValueError(f"PerturbPose: {name}={value}: expected a finite value >= 0")
+        if rot_deg > 180:
+            raise ValueError(f"PerturbPose: rot_deg={rot_deg}: expected <= 180 (a rotation angle)")
+        super().__init__(in_keys=[key], out_keys=[key])
+        self.rot_deg, self.trans_mm, self.seed = float(rot_deg), float(trans_mm), int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.error: torch.Tensor | None = None  # float64 [*B, 4, 4], set at reset
+
+    def sample_errors(self, n: int) -> torch.Tensor:
+        """``n`` errors E, float64 [n, 4, 4], from the transform's generator."""
+        axis, direction = torch.randn(2, n, 3, generator=self.generator, dtype=torch.float64)
+        axis = axis / axis.norm(dim=-1, keepdim=True)
+        direction = direction / direction.norm(dim=-1, keepdim=True)
+        x, y, z = (axis * math.radians(self.rot_deg)).unbind(-1)
+        zero = torch.zeros_like(x)
+        skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).view(n, 3, 3)
+        return make_se3(torch.linalg.matrix_exp(skew), direction * (self.trans_mm / 1000.0))
+
+    def new_episodes(self, batch_size: torch.Size, rows: torch.Tensor | None = None) -> None:
+        """Draw the errors of the episodes starting now: every row of ``batch_size``, or only
+        ``rows`` (bool [*batch_size], a batched env's partial reset) keeping the others'."""
+        batch = torch.Size(batch_size)
+        if rows is None or self.error is None or self.error.shape[:-2] != batch:
+            self.error = self.sample_errors(batch.numel()).view(*batch, 4, 4)
+            return
+        rows = rows.reshape(batch).cpu()
+        self.error = self.error.clone()
+        self.error[rows] = self.sample_errors(int(rows.sum()))
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        batch = tensordict_reset.batch_size
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        rows = None if mask is None else mask.reshape(batch.numel(), -1).any(-1).reshape(batch)
+        self.new_episodes(batch, rows)
+        return self._call(tensordict_reset)
+
+    def _apply_transform(self, pose: torch.Tensor) -> torch.Tensor:
+        if self.error is None:
+            raise RuntimeError(f"PerturbPose: {self.in_keys[0]} seen before any reset (the error is drawn at reset)")
+        if pose.shape != self.error.shape:
+            raise ValueError(f"PerturbPose: {self.in_keys[0]} has shape {tuple(pose.shape)}, expected "
+                             f"{tuple(self.error.shape)} (the batch seen at reset)")
+        return (pose.double() @ self.error.to(pose.device)).to(pose.dtype)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if self.in_keys[0] not in observation_spec.keys(True, True):
+            raise KeyError(f"PerturbPose: the env's observation spec has no {self.in_keys[0]} (the pose to perturb)")
+        return observation_spec

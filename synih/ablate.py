@@ -1,0 +1,424 @@
+"""Issue 10's ablation sweeps, one command each: jobs of ``train.py``, then a table and a plot.
+
+    python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
+
+``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` (calibration, nvs_objective,
+nvs_inputs, crop, backbone, pretrained_vs_finetuned)::
+
+    title: what the sweep asks
+    views: [av, av_gtih, av_synih]    # every variant runs under each of these view configs
+    variants: {NAME: [overrides]}     # what differs between the arms
+    base: [overrides]                 # optional: a synthesizer trained first (train.py stage=nvs);
+                                      #   its model directory replaces <base> in the variants
+    plot: bars | line                 # line: success vs eval.pose_noise (calibration)
+    grid: [variant, ...]              # optional: image grid AV | GT-IH | these variants' synthesizers
+
+Job ``<variant>-<views>`` runs ``python train.py threads=1 <variant overrides> views=V <your
+overrides> hydra.run.dir=OUT/NAME/<job>``, one after the other; your overrides apply to every job
+and may not set what the sweep varies (views, or a key two variants set differently). train.py
+caches every model by the config that made it, so the jobs of a sweep (and of the main run) share
+what they have in common. A job whose ``results.json`` exists and whose recorded overrides
+(Hydra's ``.hydra/overrides.yaml``) match is skipped, so a killed sweep resumes; ``--force``
+reruns. Finally ``OUT/NAME/results.md``, ``results.csv``, ``results.png`` (grouped bars of success
+per view config, or for ``plot: line`` success vs rotation and vs translation error; NVS PSNR /
+SSIM are the held-out offline metrics, on exact poses) and ``nvs_grid.png`` if the sweep has a
+``grid``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ABLATION_DIR = ROOT / "conf" / "ablation"
+BASE_TOKEN = "<base>"
+VIEW_LABELS = {"av": "AV", "av_gtih": "AV+GT-IH", "av_synih": "AV+Syn-IH"}
+TWO_STAGE_LABEL = "AV+Syn-IH (two-stage)"
+PLOTS = ("bars", "line")
+
+
+def override_key(override: str) -> str:
+    """The config key a Hydra override sets: ``++nvs.base=X`` -> ``nvs.base``."""
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run of train.py: ``overrides`` are its config overrides, in order (the last one wins)."""
+
+    name: str
+    variant: str
+    views: str
+    overrides: tuple[str, ...]
+
+    def command(self, run_dir: Path) -> list[str]:
+        return [sys.executable, str(ROOT / "train.py"), *self.overrides, f"hydra.run.dir={run_dir}"]
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """A sweep definition (see the module docstring); built by :func:`load_ablation`."""
+
+    name: str
+    title: str
+    views: tuple[str, ...]
+    variants: dict[str, tuple[str, ...]]
+    base: tuple[str, ...] | None = None
+    plot: str = "bars"
+    grid: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        where = f"ablation {self.name}"
+        if not self.views or any(v not in VIEW_LABELS for v in self.views):
+            raise ValueError(f"{where}: views={list(self.views)}, expected a non-empty list of {sorted(VIEW_LABELS)}")
+        if not self.variants:
+            raise ValueError(f"{where}: no variants")
+        for name, overrides in self.variants.items():
+            if not re.fullmatch(r"[A-Za-z0-9_.]+", name):
+                raise ValueError(f"{where}: variant name {name!r}: expected letters, digits, '_' or '.'")
+            if any(not isinstance(o, str) or "=" not in o for o in overrides):
+                raise ValueError(f"{where}: variant {name}: expected a list of key=value overrides, got {list(overrides)}")
+            if any(override_key(o) == "views" for o in overrides):
+                raise ValueError(f"{where}: variant {name} sets views; list the view configs under `views:`")
+        if self.plot not in PLOTS:
+            raise ValueError(f"{where}: plot={self.plot!r}, expected one of {PLOTS}")
+        unknown = sorted(set(self.grid) - set(self.variants))
+        if unknown:
+            raise ValueError(f"{where}: grid names {unknown}, which are not variants ({sorted(self.variants)})")
+        if self.grid and "av_synih" not in self.views:
+            raise ValueError(f"{where}: a grid of synthesized views needs views to include av_synih")
+        uses_base = any(BASE_TOKEN in o for ov in self.variants.values() for o in ov)
+        if uses_base and self.base is None:
+            raise ValueError(f"{where}: variants use {BASE_TOKEN} but there is no `base:` to train it")
+
+    @property
+    def varied_keys(self) -> set[str]:
+        """``views`` and every key that two variants set to different values."""
+        values: dict[str, set[str]] = {}
+        for overrides in self.variants.values():
+            for o in overrides:
+                values.setdefault(override_key(o), set()).add(o.split("=", 1)[1])
+        return {"views"} | {k for k, v in values.items() if len(v) > 1}
+
+    def uses_base(self, variants) -> bool:
+        return any(BASE_TOKEN in o for v in variants for o in self.variants[v])
+
+    def selected(self, only: list[str] | None) -> list[str]:
+        if not only:
+            return list(self.variants)
+        unknown = sorted(set(only) - set(self.variants))
+        if unknown:
+            raise ValueError(f"ablation {self.name}: --only {unknown}: not variants (have {sorted(self.variants)})")
+        return [v for v in self.variants if v in only]
+
+    def check_overrides(self, overrides) -> None:
+        clash = sorted({override_key(o) for o in overrides} & self.varied_keys)
+        if clash:
+            raise ValueError(f"ablation {self.name}: your overrides set {clash}, which this sweep varies")
+
+    def jobs(self, overrides=(), base_dir: str | None = None, only: list[str] | None = None) -> list[Job]:
+        """Every (variant, views) job: ``threads=1``, the variant's overrides, ``views=V``, then
+        ``overrides`` (last, so they win). ``<base>`` stays literal while ``base_dir`` is None."""
+        overrides = list(overrides)
+        self.check_overrides(overrides)
+        out = []
+        for variant in self.selected(only):
+            mine = [o.replace(BASE_TOKEN, base_dir) if base_dir is not None else o for o in self.variants[variant]]
+            for views in self.views:
+                job_overrides = ("threads=1", *mine, f"views={views}", *overrides)
+                out.append(Job(f"{variant}-{views}", variant, views, job_overrides))
+        return out
+
+    def base_overrides(self, overrides=()) -> tuple[str, ...]:
+        """Overrides of the base synthesizer's job: ``threads=1``, ``overrides``, ``base``, ``stage=nvs``."""
+        return ("threads=1", *overrides, *(self.base or ()), "stage=nvs")
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in ABLATION_DIR.glob("*.yaml"))
+
+
+def load_ablation(name: str, directory: Path = ABLATION_DIR) -> Ablation:
+    """The sweep ``directory/name.yaml`` (one-line errors for a missing file or a bad entry)."""
+    from omegaconf import OmegaConf
+
+    path = Path(directory) / f"{name}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"ablation {name!r}: no {path} (available: {', '.join(available())})")
+    raw = OmegaConf.to_container(OmegaConf.load(path))
+    allowed = {"title", "views", "variants", "base", "plot", "grid"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {unknown}; valid keys: {sorted(allowed)}")
+    variants = raw.get("variants") or {}
+    if not isinstance(variants, dict):
+        raise ValueError(f"{path}: variants must map a name to a list of overrides")
+    return Ablation(
+        name=name, title=str(raw.get("title", name)), views=tuple(raw.get("views") or ()),
+        variants={str(k): tuple(v or ()) for k, v in variants.items()},
+        base=None if raw.get("base") is None else tuple(raw["base"]), plot=str(raw.get("plot", "bars")),
+        grid=tuple(raw.get("grid") or ()),
+    )  # fmt: skip
+
+
+def compose_config(overrides):
+    """The config train.py would run with ``overrides`` (Hydra compose, nothing runs)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+# ------------------------------------------------------------------------------------ running
+def _train(cmd: list[str], what: str) -> None:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    print(f"[ablate] {what}: {shlex.join(cmd)}", flush=True)
+    rc = subprocess.run(cmd, env=env).returncode
+    if rc != 0:
+        raise RuntimeError(f"[ablate] {what} failed (exit {rc}): {shlex.join(cmd)}")
+
+
+def is_done(job: Job, run_dir: Path) -> bool:
+    """``results.json`` exists and Hydra recorded exactly this job's overrides."""
+    from omegaconf import OmegaConf
+
+    recorded = run_dir / ".hydra" / "overrides.yaml"
+    if not (run_dir / "results.json").is_file() or not recorded.is_file():
+        return False
+    return list(OmegaConf.load(recorded)) == list(job.overrides)
+
+
+def run_job(job: Job, run_dir: Path, force: bool = False) -> Path:
+    """Run ``job`` into ``run_dir`` unless it is done; returns its results.json."""
+    if not force and is_done(job, run_dir):
+        print(f"[ablate] {job.name}: done, reusing {run_dir / 'results.json'}")
+    else:
+        _train(job.command(run_dir), job.name)
+    path = run_dir / "results.json"
+    if not path.is_file():
+        raise RuntimeError(f"[ablate] {job.name}: train.py wrote no {path} (did an override change stage=?)")
+    return path
+
+
+def base_synthesizer(ablation: Ablation, overrides=()) -> str:
+    """Train (or reuse) the sweep's base synthesizer; returns its model directory."""
+    import torch
+
+    from synih.pipeline import stage_nvs
+
+    cmd = [sys.executable, str(ROOT / "train.py"), *ablation.base_overrides(overrides)]
+    _train(cmd, "base synthesizer")
+    torch.set_num_threads(1)
+    return str(stage_nvs(compose_config(ablation.base_overrides(overrides))))  # the cached model just trained
+
+
+# ------------------------------------------------------------------------------------ report
+def read_results(path: Path) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+
+
+def result_rows(jobs: list[Job], root: Path) -> list[dict]:
+    """One flat row per job with a ``root/<job>/results.json`` (jobs not run yet are left out)."""
+    rows = []
+    for job in jobs:
+        path = Path(root) / job.name / "results.json"
+        if not path.is_file():
+            continue
+        r = read_results(path)
+        two = r.get("protocols", {}).get("two_stage") or {}
+        nvs = r.get("nvs") or {}
+        noise = r.get("pose_noise") or {}
+        rows.append({
+            "job": job.name, "variant": job.variant, "views": r["views"],
+            "success_mean": r["success_rate_mean"], "success_std": r["success_rate_std"],
+            "two_stage_mean": two.get("success_rate_mean"), "two_stage_std": two.get("success_rate_std"),
+            "psnr": nvs.get("psnr"), "ssim": nvs.get("ssim"), "ms_per_frame": nvs.get("ms_per_frame"),
+            "rot_deg": noise.get("rot_deg"), "trans_mm": noise.get("trans_mm"),
+            "seeds": len(r["seeds"]), "repeats": r.get("repeats"),
+        })  # fmt: skip
+    return rows
+
+
+def _pm(mean, std) -> str:
+    return "–" if mean is None else f"{mean:.2f} ± {std:.2f}"
+
+
+def format_table(ablation: Ablation, rows: list[dict]) -> str:
+    """Markdown: one row per job, success (direct, two-stage) and the NVS metrics where present."""
+    pose = ablation.plot == "line"
+    head = ["variant", "views"] + (["rotation (deg)", "translation (mm)"] if pose else [])
+    head += ["success", "two-stage", "NVS PSNR / SSIM", "NVS ms/frame"]
+    lines = [f"**{ablation.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["variant"], VIEW_LABELS.get(r["views"], r["views"])]
+        if pose:
+            cells += ["–" if r[k] is None else f"{r[k]:g}" for k in ("rot_deg", "trans_mm")]
+        cells += [_pm(r["success_mean"], r["success_std"]), _pm(r["two_stage_mean"], r["two_stage_std"]),
+                  "–" if r["psnr"] is None else f"{r['psnr']:.2f} dB / {r['ssim']:.3f}",
+                  "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    sizes = sorted({(r["seeds"], r["repeats"]) for r in rows})
+    lines += ["", "success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sizes)]
+    return "\n".join(lines)
+
+
+CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_stage_mean", "two_stage_std", "psnr", "ssim",
+              "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats")
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if r[k] is None else r[k] for k in CSV_FIELDS})
+    os.replace(tmp, path)
+
+
+def bar_values(rows: list[dict]) -> tuple[list[str], list[str], dict]:
+    """(groups = view-config columns, series = variants, {(group, variant): (mean, std)})."""
+    values = {}
+    for r in rows:
+        values[(VIEW_LABELS[r["views"]], r["variant"])] = (r["success_mean"], r["success_std"])
+        if r["two_stage_mean"] is not None:
+            values[(TWO_STAGE_LABEL, r["variant"])] = (r["two_stage_mean"], r["two_stage_std"])
+    order = [*VIEW_LABELS.values(), TWO_STAGE_LABEL]
+    groups = [g for g in order if any(k[0] == g for k in values)]
+    series = list(dict.fromkeys(r["variant"] for r in rows))
+    return groups, series, values
+
+
+def line_plot(ablation: Ablation, rows: list[dict], path: Path) -> None:
+    """Success (mean ± std over repeats) vs rotation error (translation 0) and vs translation
+    error (rotation 0), direct and two-stage protocols."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from synih.report import save_figure
+
+    rows = [r for r in rows if r["rot_deg"] is not None]
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4), sharey=True)
+    for ax, (x_key, other, xlabel) in zip(axes, (("rot_deg", "trans_mm", "rotation error (deg)"),
+                                                 ("trans_mm", "rot_deg", "translation error (mm)"))):
+        sweep = sorted((r for r in rows if r[other] == 0), key=lambda r: r[x_key])
+        x = [r[x_key] for r in sweep]
+        for mean, std, label in (("success_mean", "success_std", "direct"),
+                                 ("two_stage_mean", "two_stage_std", "two-stage")):
+            if sweep and all(r[mean] is not None for r in sweep):
+                ax.errorbar(x, [r[mean] for r in sweep], yerr=[r[std] for r in sweep], marker="o", capsize=3, label=label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(0, 1.05)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success rate")
+    axes[1].legend(fontsize=8)
+    fig.suptitle(ablation.title, fontsize=10)
+    save_figure(fig, path)
+
+
+def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 8) -> Path:
+    """Image grid of held-out target-task frames, one row each: AV | GT-IH | one column per
+    ``ablation.grid`` variant, synthesized by the transform its evaluation used (the job's cached
+    model and ``nvs.sampler``; nothing trains)."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from synih import keys
+    from synih.data.buffer import load_buffer
+    from synih.pipeline import SynthesisFactory, demos_path, resolve_device, stage_nvs
+    from synih.training.nvs_trainer import image_grid, write_png
+
+    by_variant = {j.variant: j for j in jobs if j.views == "av_synih"}
+    columns, inputs = [], None
+    for variant in ablation.grid:
+        cfg = compose_config(by_variant[variant].overrides)
+        if inputs is None:
+            valid = load_buffer(demos_path(cfg)).frames("valid")
+            frames = valid[torch.linspace(0, valid.batch_size[0] - 1, rows_shown).round().long()]
+            frames = frames.apply(lambda x: x.as_subclass(torch.Tensor))
+            columns += [frames.get(keys.AV_IMAGE), frames.get(keys.IH_IMAGE)]
+            inputs = frames.select(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
+        sampler = OmegaConf.to_container(cfg.nvs.sampler, resolve=True) if cfg.nvs.get("sampler") else {}
+        synthesis = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device))()
+        columns.append(synthesis.module(inputs.clone()).get(keys.IH_IMAGE).cpu())
+    return write_png(path, image_grid(columns))
+
+
+def report(ablation: Ablation, jobs: list[Job], root: Path) -> list[Path]:
+    """Write ``root/results.md``, ``results.csv`` and ``results.png`` from the jobs' results."""
+    from synih.report import grouped_bars
+
+    rows = result_rows(jobs, root)
+    if not rows:
+        raise FileNotFoundError(f"ablation {ablation.name}: no results.json under {root}/<job>/ yet")
+    table = format_table(ablation, rows)
+    tmp = root / f".results.md.{os.getpid()}.tmp"
+    tmp.write_text(table + "\n")
+    os.replace(tmp, root / "results.md")
+    write_csv(rows, root / "results.csv")
+    if ablation.plot == "line":
+        line_plot(ablation, rows, root / "results.png")
+    else:
+        grouped_bars(*bar_values(rows), root / "results.png", title=ablation.title)
+    print(table)
+    return [root / "results.md", root / "results.csv", root / "results.png"]
+
+
+# ------------------------------------------------------------------------------------ entry
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m synih.ablate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("name", help=f"the sweep: {', '.join(available())}")
+    ap.add_argument("overrides", nargs="*", help="hydra overrides for every job (e.g. profile=smoke task=lift)")
+    ap.add_argument("--out", default="outputs/ablation", help="jobs run in OUT/NAME/<job>/ (default: %(default)s)")
+    ap.add_argument("--dry-run", action="store_true", help="print the jobs and exit")
+    ap.add_argument("--force", action="store_true", help="rerun jobs that are done")
+    ap.add_argument("--only", default=None, help="comma-separated variants to run (default: all)")
+    ap.add_argument("--base", default=None, help="use this synthesizer for <base> instead of training the sweep's base")
+    args = ap.parse_intermixed_args(argv)  # options may sit between the overrides
+    ablation = load_ablation(args.name)
+    only = args.only.split(",") if args.only else None
+    root = Path(args.out) / ablation.name
+    needs_base = ablation.uses_base(ablation.selected(only))
+    if args.dry_run:
+        jobs = ablation.jobs(args.overrides, base_dir=args.base, only=only)
+        print(f"ablation {ablation.name}: {ablation.title}; {len(jobs)} jobs -> {root}/<job>/results.json")
+        if needs_base and args.base is None:
+            cmd = [sys.executable, str(ROOT / "train.py"), *ablation.base_overrides(args.overrides)]
+            print(f"  base (its model directory replaces {BASE_TOKEN}): {shlex.join(cmd)}")
+        for job in jobs:
+            print(f"  {job.name}: {shlex.join(job.command(root / job.name))}")
+        return
+    ablation.check_overrides(args.overrides)
+    base_dir = args.base
+    if needs_base and base_dir is None:
+        base_dir = base_synthesizer(ablation, args.overrides)
+    jobs = ablation.jobs(args.overrides, base_dir=base_dir, only=only)
+    for job in jobs:
+        run_job(job, root / job.name, force=args.force)
+    written = report(ablation, jobs, root)
+    if ablation.grid and all(v in {j.variant for j in jobs} for v in ablation.grid):
+        import torch
+
+        torch.set_num_threads(1)
+        written.append(nvs_grid(ablation, jobs, root / "nvs_grid.png"))
+        print(f"nvs_grid.png columns: AV | GT-IH | {' | '.join(ablation.grid)}")
+    print("wrote " + ", ".join(str(p) for p in written))
+
+
+if __name__ == "__main__":
+    main()

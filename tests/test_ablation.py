@@ -1,0 +1,280 @@
+"""Issue 10's ablation machinery: the calibration-error transform (exact sizes, per-episode
+constancy, seeding, identity, specs on the real Lift env, the pipeline hook), the frozen-base
+synthesizer, every sweep's jobs composing into valid configs, and the sweep report (table, CSV,
+plots, NVS image grid) from results files written by the real results builder."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from omegaconf import DictConfig, OmegaConf
+from PIL import Image
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import Compose, RenameTransform
+from torchrl.envs.utils import check_env_specs
+
+from synih import keys
+from synih.ablate import (Ablation, Job, available, bar_values, compose_config, is_done, load_ablation, main, nvs_grid,
+                          report)
+from synih.envs import EnvConfig, make_env
+from synih.evaluate import build_results, write_results
+from synih.geometry import check_se3, invert_se3
+from synih.modules.nvs import NVSConfig, NVSModel, save_nvs
+from synih.transforms import PerturbPose, SynthesizeInHand
+
+EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
+TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
+            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
+            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=1)
+JOBS = {"calibration": 9, "nvs_objective": 2, "nvs_inputs": 3, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 3}
+
+
+def angle_deg(E: torch.Tensor) -> torch.Tensor:
+    """Rotation angle of [..., 4, 4] from the trace of its rotation block."""
+    cos = (E[..., :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+
+
+def rel_error(td) -> torch.Tensor:
+    """inv(exact T_AV->IH) @ perturbed T_AV->IH in float64: the error E the transform applied."""
+    return invert_se3(td[EXACT].double()) @ td[keys.T_AV_IH].double()
+
+
+@pytest.fixture(scope="module")
+def lift():
+    env = make_env(EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,), horizon=50, seed=0))
+    yield env
+    env.close()
+
+
+def perturbed(base, rot_deg, trans_mm, seed=0) -> TransformedEnv:
+    copy = RenameTransform([keys.T_AV_IH], [EXACT], create_copy=True)
+    return TransformedEnv(base, Compose(copy, PerturbPose(rot_deg, trans_mm, seed=seed)))
+
+
+def tiny_nvs_dir(path, seed=0):
+    torch.manual_seed(seed)
+    save_nvs(path, NVSModel(NVSConfig(**TINY)))
+    return path
+
+
+# ------------------------------------------------------------------------------------ PerturbPose
+@pytest.mark.parametrize("rot_deg, trans_mm", [(0.5, 2.0), (5.0, 20.0), (180.0, 0.1)])
+def test_errors_have_exactly_the_requested_angle_and_translation_norm(rot_deg, trans_mm):
+    E = PerturbPose(rot_deg, trans_mm, seed=3).sample_errors(64)
+    check_se3(E, "E", atol=1e-12)
+    assert torch.allclose(angle_deg(E), torch.full((64,), rot_deg, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(E[:, :3, 3].norm(dim=-1) * 1000, torch.full((64,), trans_mm, dtype=torch.float64), atol=1e-9)
+    directions = E[:, :3, 3] / E[:, :3, 3].norm(dim=-1, keepdim=True)
+    assert directions.mean(0).norm() < 0.4  # random directions, not one axis
+
+
+def test_zero_error_is_the_identity_and_bad_sizes_fail_naming_the_value():
+    assert torch.equal(PerturbPose(0, 0).sample_errors(3), torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
+    for kwargs, match in (({"rot_deg": -1, "trans_mm": 0}, "rot_deg=-1"), ({"rot_deg": 200, "trans_mm": 0}, "rot_deg=200"),
+                          ({"rot_deg": 1, "trans_mm": float("nan")}, "trans_mm=nan")):
+        with pytest.raises(ValueError, match=match):
+            PerturbPose(**kwargs)
+
+
+def test_on_lift_the_error_has_the_exact_size_stays_within_an_episode_and_is_redrawn_at_reset(lift):
+    env = perturbed(lift, 2.0, 10.0, seed=7)
+    ep1, ep2 = env.rollout(4), env.rollout(2)
+    E1 = torch.cat([rel_error(ep1), rel_error(ep1["next"])])
+    assert (ep1[EXACT][0] - ep1["next", EXACT][-1]).abs().max() > 1e-3  # the arm moved, the error did not
+    assert torch.allclose(E1, E1[:1].expand_as(E1), atol=1e-5)
+    assert abs(angle_deg(E1[0]).item() - 2.0) < 5e-3 and abs(E1[0, :3, 3].norm().item() * 1000 - 10.0) < 1e-3
+    E2 = rel_error(ep2)
+    assert (E2[0] - E1[0]).abs().max() > 1e-3 and abs(angle_deg(E2[0]).item() - 2.0) < 5e-3
+    same, other = perturbed(lift, 2.0, 10.0, seed=7).rollout(1), perturbed(lift, 2.0, 10.0, seed=8).rollout(1)
+    assert torch.allclose(rel_error(same)[0], E1[0], atol=1e-6)
+    assert (rel_error(other)[0] - E1[0]).abs().max() > 1e-3
+    exact = perturbed(lift, 0.0, 0.0).rollout(2)
+    assert torch.equal(exact[keys.T_AV_IH], exact[EXACT]) and torch.equal(exact["next", keys.T_AV_IH], exact["next", EXACT])
+
+
+def test_partial_reset_redraws_only_the_rows_starting_an_episode():
+    t = PerturbPose(1.0, 5.0, seed=0)
+    t.new_episodes(torch.Size([3]))
+    before = t.error.clone()
+    pose = torch.eye(4).expand(3, 4, 4).clone()
+    out = t._reset(TensorDict({"_reset": torch.tensor([[False], [True], [False]])}, [3]),
+                   TensorDict({keys.T_AV_IH: pose}, [3]))
+    assert torch.equal(t.error[[0, 2]], before[[0, 2]]) and (t.error[1] - before[1]).abs().max() > 1e-3
+    assert torch.allclose(out[keys.T_AV_IH].double(), t.error, atol=1e-7)
+    assert abs(angle_deg(t.error[1]).item() - 1.0) < 1e-9
+    with pytest.raises(ValueError, match="shape"):
+        t._apply_transform(torch.eye(4))
+
+
+def test_pipeline_hook_puts_the_error_before_synthesis_and_the_env_specs_check(lift, tmp_path):
+    from synih.pipeline import PoseNoiseFactory, SynthesisFactory, pose_noise_fields, with_pose_noise
+
+    nvs_dir = tiny_nvs_dir(tmp_path / "nvs")
+    cfg = compose_config(["views=av_synih", "eval.pose_noise.rot_deg=1", "eval.pose_noise.trans_mm=5"])
+    factory = with_pose_noise(cfg, SynthesisFactory(str(nvs_dir), {"num_steps": 1}, "cpu"))
+    assert isinstance(factory, PoseNoiseFactory)
+    transform = factory()
+    assert [type(t) for t in transform] == [PerturbPose, SynthesizeInHand]
+    assert (transform[0].rot_deg, transform[0].trans_mm) == (1.0, 5.0)
+    env = TransformedEnv(lift, transform)
+    check_env_specs(env, seed=0)
+    assert env.reset()[keys.IH_IMAGE].shape == (3, 32, 32) and factory.ms_per_frame() > 0
+    assert pose_noise_fields(cfg) == {"pose_noise": {"rot_deg": 1.0, "trans_mm": 5.0, "seed": 0}}
+    exact = SynthesisFactory(str(nvs_dir), {}, "cpu")
+    assert with_pose_noise(compose_config(["views=av_synih"]), exact) is exact
+    with pytest.raises(ValueError, match="views=av "):
+        with_pose_noise(compose_config(["views=av", "eval.pose_noise.rot_deg=1"]), None)
+    assert pose_noise_fields(compose_config(["views=av"])) == {}
+
+
+def test_frozen_synthesizer_is_the_base_as_it_is(tmp_path):
+    from synih.pipeline import stage_nvs
+
+    base = tiny_nvs_dir(tmp_path / "base")
+    assert stage_nvs(compose_config([f"++nvs.base={base}", "++nvs.frozen=true", f"data.root={tmp_path}"])) == base
+    with pytest.raises(ValueError, match="nvs.base"):
+        stage_nvs(compose_config(["++nvs.frozen=true"]))
+    with pytest.raises(FileNotFoundError, match="missing"):
+        stage_nvs(compose_config([f"++nvs.base={tmp_path / 'missing'}", "++nvs.frozen=true"]))
+
+
+# ------------------------------------------------------------------------------------ sweeps
+def assert_applied(cfg: DictConfig, override: str) -> None:
+    key, value = override.split("=", 1)
+    got = OmegaConf.select(cfg, key.lstrip("+"))
+    got = got.name if isinstance(got, DictConfig) else got  # a config group's choice
+    assert got == yaml.safe_load(value), f"{override}: composed {got!r}"
+
+
+@pytest.mark.parametrize("name", sorted(JOBS))
+def test_every_sweep_job_composes_a_valid_config(name, tmp_path):
+    from synih.pipeline import pose_noise
+
+    assert set(available()) == set(JOBS)
+    ablation = load_ablation(name)
+    jobs = ablation.jobs(["profile=smoke"], base_dir=str(tmp_path))
+    assert len(jobs) == JOBS[name] and len({j.name for j in jobs}) == len(jobs)
+    for job in jobs:
+        cfg = compose_config(job.overrides)
+        assert cfg.views.name == job.views and cfg.threads == 1 and cfg.eval.num_seeds == 2  # the smoke profile
+        for override in ablation.variants[job.variant]:
+            assert_applied(cfg, override.replace("<base>", str(tmp_path)))
+        if job.views == "av_synih":
+            NVSConfig.preset(cfg.nvs.preset, **OmegaConf.to_container(cfg.nvs.model))  # e.g. condition=pose_only
+            noise = pose_noise(cfg)
+            PerturbPose(noise["rot_deg"], noise["trans_mm"], noise["seed"])
+    if ablation.base is not None:
+        cfg = compose_config(ablation.base_overrides(["profile=smoke"]))
+        assert cfg.stage == "nvs" and cfg.task.name == "can"
+
+
+def test_dry_run_lists_the_jobs_and_bad_requests_fail_clearly(capsys):
+    main(["pretrained_vs_finetuned", "profile=smoke", "--dry-run"])
+    out = capsys.readouterr().out
+    assert "task=can stage=nvs" in out and out.count("hydra.run.dir=") == 3 and "++nvs.frozen=true" in out
+    main(["calibration", "--dry-run", "--only", "exact,rot5deg"])
+    assert capsys.readouterr().out.count("hydra.run.dir=") == 2
+    with pytest.raises(ValueError, match="views"):
+        main(["crop", "views=av", "--dry-run"])
+    with pytest.raises(ValueError, match="crop0.7"):
+        main(["crop", "--only", "crop0.7", "--dry-run"])
+    with pytest.raises(FileNotFoundError, match="calibration"):
+        load_ablation("nope")
+
+
+def test_a_job_counts_as_done_only_with_results_and_the_same_overrides(tmp_path):
+    job = Job("a-av", "a", "av", ("threads=1", "views=av"))
+    (tmp_path / ".hydra").mkdir()
+    (tmp_path / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(list(job.overrides)))
+    assert not is_done(job, tmp_path)
+    write_results(tmp_path, {"views": "av"})
+    assert is_done(job, tmp_path)
+    assert not is_done(Job("a-av", "a", "av", ("threads=1", "views=av", "profile=smoke")), tmp_path)
+
+
+# ------------------------------------------------------------------------------------ reports
+def write_job(root, job: str, views: str, direct, av_only=None, nvs=None, **extra) -> None:
+    seeds = list(range(len(direct)))
+    r = build_results("lift", views, "fmp", seeds, np.array(direct), av_only=None if av_only is None else np.array(av_only),
+                      nvs=nvs, **extra)
+    write_results(root / job, r)
+
+
+def assert_png(path, min_size=(200, 150)):
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with Image.open(path) as im:
+        assert im.size[0] >= min_size[0] and im.size[1] >= min_size[1]
+
+
+def test_calibration_report_table_csv_and_line_plot(tmp_path):
+    ablation = load_ablation("calibration")
+    jobs = ablation.jobs()
+    nvs = {"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 5.0}
+    for job, noise, direct in (("exact-av_synih", (0, 0), [[1, 0], [0, 1]]), ("rot1deg-av_synih", (1, 0), [[1, 1], [1, 1]]),
+                               ("trans5mm-av_synih", (0, 5), [[0, 0], [0, 1]])):
+        write_job(tmp_path, job, "av_synih", direct, av_only=[[0, 1], [0, 0]], nvs=nvs,
+                  pose_noise={"rot_deg": float(noise[0]), "trans_mm": float(noise[1]), "seed": 0})
+    paths = report(ablation, jobs, tmp_path)
+    table = (tmp_path / "results.md").read_text()
+    assert "| exact | AV+Syn-IH | 0 | 0 | 0.50 ± 0.00 | 0.75 ± 0.25 | 20.00 dB / 0.800 | 5.0 |" in table
+    assert "| rot1deg | AV+Syn-IH | 1 | 0 | 1.00 ± 0.00 | 1.00 ± 0.00 |" in table
+    assert "| trans5mm | AV+Syn-IH | 0 | 5 | 0.25 ± 0.25 | 0.50 ± 0.50 |" in table
+    assert "rot2deg" not in table and "2 seeds x 2 repeats" in table
+    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    assert [r["job"] for r in rows] == ["exact-av_synih", "rot1deg-av_synih", "trans5mm-av_synih"]
+    assert float(rows[2]["success_mean"]) == 0.25 and float(rows[2]["trans_mm"]) == 5.0 and float(rows[0]["psnr"]) == 20.0
+    assert_png(paths[2])
+
+
+def test_view_sweep_report_has_grouped_bars_per_view_config(tmp_path):
+    ablation = load_ablation("crop")
+    write_job(tmp_path, "crop0.8-av", "av", [[1, 0]])
+    write_job(tmp_path, "crop1.0-av", "av", [[1, 1]])
+    write_job(tmp_path, "crop1.0-av_synih", "av_synih", [[0, 0]], av_only=[[1, 0]],
+              nvs={"psnr": 19.0, "ssim": 0.7, "ms_per_frame": 3.0})
+    report(ablation, ablation.jobs(), tmp_path)
+    table = (tmp_path / "results.md").read_text()
+    assert "| crop0.8 | AV | 0.50 ± 0.50 | – | – | – |" in table
+    assert "| crop1.0 | AV+Syn-IH | 0.00 ± 0.00 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 |" in table
+    groups, series, values = bar_values(_rows(ablation, tmp_path))
+    assert groups == ["AV", "AV+Syn-IH", "AV+Syn-IH (two-stage)"] and series == ["crop0.8", "crop1.0"]
+    assert values[("AV", "crop1.0")] == (1.0, 0.0) and ("AV+Syn-IH", "crop0.8") not in values
+    assert_png(tmp_path / "results.png")
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        report(ablation, ablation.jobs(), tmp_path / "empty")
+
+
+def _rows(ablation, root):
+    from synih.ablate import result_rows
+
+    return result_rows(ablation.jobs(), root)
+
+
+@pytest.fixture(scope="module")
+def lift_demos(tmp_path_factory):
+    from synih.data.collect import collect_demos
+
+    root = tmp_path_factory.mktemp("data")
+    collect_demos("Lift", root / "lift" / "demos.hdf5", num_demos=2, image_size=32, workers=0, horizon=80, val_ratio=0.5,
+                  progress=False)
+    return root
+
+
+def test_nvs_grid_shows_av_gt_and_each_variants_synthesizer(lift_demos, tmp_path):
+    from synih.data.buffer import load_buffer
+
+    a, b = tiny_nvs_dir(tmp_path / "a", seed=0), tiny_nvs_dir(tmp_path / "b", seed=1)
+    ablation = Ablation("grid_test", "t", ("av_synih",), {"a": (f"++nvs.base={a}", "++nvs.frozen=true"),
+                                                          "b": (f"++nvs.base={b}", "++nvs.frozen=true")}, grid=("a", "b"))
+    path = nvs_grid(ablation, ablation.jobs([f"data.root={lift_demos}"]), tmp_path / "grid.png", rows_shown=4)
+    grid = np.asarray(Image.open(path))
+    assert grid.shape == (4 * (32 + 2) + 2, 4 * 32 + 5 * 2, 3)
+    first_av = load_buffer(lift_demos / "lift" / "demos.hdf5").frames("valid")[0].get(keys.AV_IMAGE)
+    assert np.array_equal(grid[2:34, 2:34], first_av.permute(1, 2, 0).numpy())
+    assert not np.array_equal(grid[2:34, 70:102], grid[2:34, 104:136])  # two synthesizers, two images

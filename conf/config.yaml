@@ -56,8 +56,14 @@ eval:
   seed_start: 0
   repeats: 3          # per seed, differing only in the policy's sampling noise
   max_steps: ${task.horizon}
-  workers: 2
+  workers: 2          # > 1: trials run on one ParallelEnv of that many workers
+  retries: 2          # re-runs of a batch whose eval worker died; then its trials are errors, not failures
+  videos: 2           # first N trials -> videos/seed<S>_repeat<R>.mp4 (agent view | real in-hand | synthesized)
   nvs_frames: 256     # held-out frames for the NVS PSNR / SSIM
+  pose_noise:         # hand-eye calibration error (views=av_synih): T_AV->IH @ E per episode, E of exactly
+    rot_deg: 0.0      #   this rotation angle about a random axis (degrees)
+    trans_mm: 0.0     #   and this translation norm in a random direction (mm); 0, 0 = the exact pose
+    seed: 0
 
 profile_name: ${hydra:runtime.choices.profile}
 

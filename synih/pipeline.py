@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("synih")
 
-STAGES = ("collect", "nvs", "policy", "eval", "all")
+STAGES = ("collect", "nvs", "distill", "policy", "eval", "all")
 
 
 def demos_path(cfg: DictConfig) -> Path:
@@ -58,6 +58,9 @@ def stage_collect(cfg: DictConfig) -> Path:
     from synih.data.collect import collect_demos
 
     path = demos_path(cfg)
+    if cfg.task.get("env_name") is None:  # a real-robot task (conf/task/strawberry.yaml): nothing to simulate
+        raise ValueError(f"task={cfg.task.name} is recorded on a real robot, stage=collect cannot simulate it: import its "
+                         f"demonstrations with `python -m synih.data.import_bag BAG [BAG ...] --calib calib.yaml --out {path}`")
     summary = collect_demos(
         cfg.task.env_name, path, int(cfg.collect.num_demos), image_size=int(cfg.env.image_size),
         workers=int(cfg.collect.workers), seed=int(cfg.collect.seed), horizon=int(cfg.task.horizon),
@@ -92,9 +95,70 @@ def _logger(cfg: DictConfig, run_dir: Path, name: str, total_steps: int | None =
 
 
 # --------------------------------------------------------------------------------- nvs
+# Sampler settings that never change the trained model (left out of its hash, so adding them kept old hashes).
+_SAMPLER_SPEED_KEYS = ("guidance_steps", "amp", "attention", "compile")
+
+
 def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
-    return {"task": cfg.task.name, "data": data_fp, "nvs": _plain(cfg.nvs), "image_size": cfg.env.image_size,
-            "seed": cfg.seed}
+    """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
+    out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
+    nvs = _plain(cfg.nvs)
+    nvs.pop("distill", None)
+    if isinstance(nvs.get("sampler"), dict):
+        sampler = {k: v for k, v in nvs["sampler"].items() if k not in _SAMPLER_SPEED_KEYS}
+        if sampler.get("name") == "student":
+            sampler["name"] = "ddim"
+        nvs["sampler"] = sampler
+    return {"task": cfg.task.name, "data": data_fp, "nvs": nvs, "image_size": cfg.env.image_size, "seed": cfg.seed}
+
+
+def stage_distill(cfg: DictConfig) -> Path:
+    """Distil (or reuse) the few-step student of ``nvs=``'s trained model (``nvs.distill``); returns
+    its model directory. The teacher comes from ``stage_nvs`` (trained or reused)."""
+    from synih.artifacts import Artifact
+    from synih.training.nvs_distill import DistillConfig, distill_nvs
+
+    teacher_dir = stage_nvs(cfg)
+    buffer, fp = _buffer(cfg)
+    distill_cfg = dataclass_from(DistillConfig, cfg.nvs.get("distill"), "nvs.distill",
+                                 device=resolve_device(cfg.device), seed=int(cfg.seed))
+    spec = {"teacher": str(teacher_dir), "data": fp, "distill": _plain(cfg.nvs.get("distill"))}
+    art = Artifact(cfg.artifacts.root, "nvs_student", spec)
+    if art.done:
+        print(f"[distill] reusing {art.dir}")
+        return art.dir / "nvs"
+
+    def build(d: Path):
+        logger = _logger(cfg, d, f"distill-{cfg.task.name}-{cfg.nvs.name}", distill_cfg.num_steps)
+        t0 = time.time()
+        try:
+            distill_nvs(buffer, teacher_dir, distill_cfg, d, logger=logger)
+        finally:
+            logger.finish()
+        print(f"[distill] {distill_cfg.student_steps}-step student of {teacher_dir} in {time.time() - t0:.0f} s -> {d / 'nvs'}")
+
+    art.build(build)
+    return art.dir / "nvs"
+
+
+def synthesizer_dir(cfg: DictConfig) -> Path:
+    """The model the sampler config names: the distilled student for ``nvs.sampler.name=student``,
+    else the trained synthesizer."""
+    if (cfg.nvs.get("sampler") or {}).get("name") == "student":
+        return stage_distill(cfg)
+    return stage_nvs(cfg)
+
+
+def synthesis_kwargs(sampler: dict) -> dict:
+    """``nvs.sampler`` -> NVSModule keyword arguments. ``student`` samples with the student's own
+    config defaults (its few DDIM steps, no guidance)."""
+    if sampler.get("name") == "student":
+        kw = dict(sampler="ddim", num_steps=None, guidance_scale=None, guidance_steps=None)
+    else:
+        kw = dict(sampler=sampler.get("name", "ddim"), num_steps=sampler.get("num_steps"),
+                  guidance_scale=sampler.get("guidance_scale"), guidance_steps=sampler.get("guidance_steps"))
+    return {**kw, "amp": sampler.get("amp"), "attention": sampler.get("attention", "sdpa"),
+            "compile": sampler.get("compile", False)}
 
 
 def stage_nvs(cfg: DictConfig) -> Path:
@@ -103,6 +167,8 @@ def stage_nvs(cfg: DictConfig) -> Path:
     from synih.modules.nvs import NVSConfig
     from synih.training.nvs_trainer import NVSTrainerConfig, train_nvs
 
+    if cfg.nvs.get("frozen"):  # issue 10: the base synthesizer as it is (pretrained vs fine-tuned)
+        return frozen_nvs(cfg)
     buffer, fp = _buffer(cfg)
     art = Artifact(cfg.artifacts.root, "nvs", nvs_spec(cfg, fp))
     if art.done:
@@ -126,6 +192,29 @@ def stage_nvs(cfg: DictConfig) -> Path:
     return art.dir / "nvs"
 
 
+def frozen_nvs(cfg: DictConfig) -> Path:
+    """``nvs.base`` (or ``nvs.checkpoint``) used as it is, with no training on this task: a
+    ``save_nvs`` directory is returned unchanged, a ZeroNVS ``.ckpt`` is converted once into an
+    artifact that ``load_nvs`` reads. The "pretrained" arm of issue 10's pretrained-vs-fine-tuned."""
+    from synih.artifacts import Artifact
+    from synih.modules.nvs import NVSConfig, save_nvs
+    from synih.training.nvs_trainer import load_base_model
+
+    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
+    if not base:
+        raise ValueError("nvs.frozen=true needs nvs.base=DIR or nvs.checkpoint=PATH (the synthesizer to use as it is)")
+    path = Path(base)
+    if path.is_dir():
+        print(f"[nvs] using {path} as it is (nvs.frozen)")
+        return path
+    if not path.is_file():
+        raise FileNotFoundError(f"nvs.base={path}: no such NVS directory or ZeroNVS .ckpt file")
+    art = Artifact(cfg.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": _plain(cfg.nvs)})
+    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
+    art.build(lambda d: save_nvs(d / "nvs", load_base_model(path, nvs_cfg)))
+    return art.dir / "nvs"
+
+
 # --------------------------------------------------------------------------------- policy
 def policy_cameras(views: str) -> tuple[str, ...]:
     from synih.modules.policy import cameras_for_views
@@ -136,7 +225,7 @@ def policy_cameras(views: str) -> tuple[str, ...]:
 def policy_spec(cfg: DictConfig, views: str, data_fp: dict) -> dict:
     return {"task": cfg.task.name, "data": data_fp, "cameras": list(policy_cameras(views)),
             "backbone": _plain(cfg.backbone), "policy": _plain(cfg.policy), "pred_horizon": cfg.task.pred_horizon,
-            "image_size": cfg.env.image_size, "seed": cfg.seed}
+            "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
 
 
 def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
@@ -156,8 +245,9 @@ def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
     model = {k: v for k, v in _plain(cfg.policy).items() if k not in ("train", "batch_size")}
     backbone = {k: v for k, v in _plain(cfg.backbone).items() if k != "name"}
     size = int(cfg.env.image_size)
+    hw = tuple(int(v) for v in (cfg.task.get("image_hw") or (size, size)))  # real-robot tasks: the recorded size
     policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
-                                image_size=(size, size), pred_horizon=int(cfg.task.pred_horizon))
+                                image_size=hw, pred_horizon=int(cfg.task.pred_horizon))
     trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
 
     def build(d: Path):
@@ -188,7 +278,7 @@ def stage_eval(cfg: DictConfig) -> Path:
     """Evaluate ``views`` on the protocol's seeds; writes ``results.json`` in the run directory."""
     from synih.envs import EnvConfig
     from synih.evaluate import build_results, eval_seeds, write_results
-    from synih.report import format_results
+    from synih.report import bar_chart, format_results, log_results
     from synih.rollout import evaluate_policy
 
     views = cfg.views.name
@@ -198,24 +288,38 @@ def stage_eval(cfg: DictConfig) -> Path:
                         render_cameras=tuple(cfg.views.render_cameras), horizon=int(cfg.eval.max_steps),
                         control_freq=int(cfg.env.control_freq), cheap_render=bool(cfg.env.cheap_render),
                         seed=int(cfg.eval.seed_start))
-    kw = dict(seeds=seeds, repeats=int(cfg.eval.repeats), max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers))
+    kw = dict(seeds=seeds, repeats=int(cfg.eval.repeats), max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers),
+              retries=int(cfg.eval.retries))
     policy_dir = stage_policy(cfg, views)
     nvs_metrics, av_only, transform = None, None, None
     if cfg.views.in_hand_source == "nvs":
-        nvs_dir = stage_nvs(cfg)
+        nvs_dir = synthesizer_dir(cfg)
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
         av_only = evaluate_policy(stage_policy(cfg, "av"), env_cfg, **kw)
+    transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
-    direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, **kw)
-    print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s")
+    direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
+                             video_dir=run_dir() / "videos", **kw)
+    errored = f", {len(direct.errors)} trials errored (crashed workers)" if direct.errors else ""
+    print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if transform is not None:
         nvs_metrics["ms_per_frame"] = transform.ms_per_frame()
-    results = build_results(cfg.task.name, views, cfg.backbone.name, seeds, direct, av_only=av_only, nvs=nvs_metrics,
-                            max_steps=int(cfg.eval.max_steps), profile=cfg.profile_name)
+    results = build_results(cfg.task.name, views, cfg.backbone.name, seeds, direct.success,
+                            av_only=av_only.success if av_only else None, nvs=nvs_metrics, errors=direct.errors,
+                            av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
+                            profile=cfg.profile_name, **pose_noise_fields(cfg))
     path = write_results(run_dir(), results)
+    chart = run_dir() / "results.png"
+    bar_chart([results], chart)
+    logger = _logger(cfg, run_dir(), f"eval-{cfg.task.name}-{views}-{cfg.backbone.name}")
+    try:
+        log_results(logger, results, chart, direct.videos)
+    finally:
+        logger.finish()
     print(format_results([results]))
-    print(f"[eval] results -> {path}")
+    videos = f", {len(direct.videos)} videos in {run_dir() / 'videos'}" if direct.videos else ""
+    print(f"[eval] results -> {path}, chart -> {chart}{videos}")
     return path
 
 
@@ -227,9 +331,12 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
 
     buffer, _ = _buffer(cfg)
     sampler = dict(_plain(cfg.nvs.sampler) or {})
-    m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=sampler.get("num_steps"),
-                     guidance_scale=sampler.get("guidance_scale"), sampler=sampler.get("name", "ddim"),
-                     max_frames=int(cfg.eval.nvs_frames), latency_steps=(), lpips=False)
+    model = load_nvs(nvs_dir)
+    if sampler.get("name") == "student" and not model.config.name.endswith("_student"):
+        model = load_nvs(stage_distill(cfg))  # given the teacher: evaluate the student the sampler names
+    kw = synthesis_kwargs(sampler)
+    m = evaluate_nvs(model, buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
+                     sampler=kw["sampler"], max_frames=int(cfg.eval.nvs_frames), latency_steps=(), lpips=False)
     nvs = m["metrics"]["nvs"]
     return {"psnr": nvs["psnr"], "ssim": nvs["ssim"], "psnr_mask": nvs["psnr_mask"], "ssim_mask": nvs["ssim_mask"],
             "baselines": {k: v for k, v in m["metrics"].items() if k != "nvs"}, "frames": m["frames"],
@@ -248,8 +355,11 @@ class SynthesisFactory:
         from synih.modules.nvs import NVSModule, load_nvs
         from synih.transforms import SynthesizeInHand
 
-        module = NVSModule(load_nvs(self.nvs_dir), num_steps=self.sampler.get("num_steps"),
-                           guidance_scale=self.sampler.get("guidance_scale"), sampler=self.sampler.get("name", "ddim"))
+        model = load_nvs(self.nvs_dir)
+        if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
+            raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
+                             "factory from synih.pipeline.synthesizer_dir(cfg)")
+        module = NVSModule(model, **synthesis_kwargs(self.sampler))
         transform = SynthesizeInHand(module, device=self.device)
         self.transforms.append(transform)
         return transform
@@ -257,6 +367,53 @@ class SynthesisFactory:
     def ms_per_frame(self) -> float:
         frames = sum(t.frames for t in self.transforms)
         return 1000.0 * sum(t.seconds for t in self.transforms) / max(frames, 1)
+
+
+# --------------------------------------------------------------------------------- calibration noise (issue 10)
+def pose_noise(cfg: DictConfig) -> dict:
+    """``eval.pose_noise`` as plain numbers {rot_deg, trans_mm, seed} (zeros when absent)."""
+    node = cfg.eval.get("pose_noise") or {}
+    return {"rot_deg": float(node.get("rot_deg", 0.0)), "trans_mm": float(node.get("trans_mm", 0.0)),
+            "seed": int(node.get("seed", 0))}
+
+
+def pose_noise_fields(cfg: DictConfig) -> dict:
+    """The ``pose_noise`` entry of ``results.json`` for synthesized views (nothing otherwise)."""
+    return {"pose_noise": pose_noise(cfg)} if cfg.views.in_hand_source == "nvs" else {}
+
+
+def with_pose_noise(cfg: DictConfig, factory: "SynthesisFactory | None"):
+    """``factory`` unchanged for the exact pose, else a :class:`PoseNoiseFactory` around it."""
+    noise = pose_noise(cfg)
+    if noise["rot_deg"] == 0 and noise["trans_mm"] == 0:
+        return factory
+    if factory is None:
+        raise ValueError(f"eval.pose_noise={noise}: views={cfg.views.name} synthesizes nothing, "
+                         "so a pose error changes nothing (use views=av_synih)")
+    return PoseNoiseFactory(factory, **noise)
+
+
+class PoseNoiseFactory:
+    """Factory of ``Compose(PerturbPose, synthesis transform)``: the synthesizer reads T_AV->IH
+    with a hand-eye calibration error of fixed size. The k-th transform built gets the seed
+    (seed, k), so batches of a ParallelEnv evaluation draw different errors."""
+
+    def __init__(self, synthesis: SynthesisFactory, rot_deg: float, trans_mm: float, seed: int = 0):
+        self.synthesis, self.rot_deg, self.trans_mm, self.seed = synthesis, rot_deg, trans_mm, seed
+        self.built = 0
+
+    def __call__(self):
+        import numpy as np
+        from torchrl.envs.transforms import Compose
+
+        from synih.transforms import PerturbPose
+
+        seed = int(np.random.SeedSequence([self.seed, self.built]).generate_state(1)[0])
+        self.built += 1
+        return Compose(PerturbPose(self.rot_deg, self.trans_mm, seed=seed), self.synthesis())
+
+    def ms_per_frame(self) -> float:
+        return self.synthesis.ms_per_frame()
 
 
 # --------------------------------------------------------------------------------- entry
@@ -272,8 +429,15 @@ def run(cfg: DictConfig) -> None:
         stage_collect(cfg)
     elif stage == "nvs":
         stage_nvs(cfg)
+    elif stage == "distill":
+        stage_distill(cfg)
     elif stage == "policy":
         stage_policy(cfg)
+    elif cfg.task.get("env_name") is None:  # a real-robot task: train what it needs, deploy instead of eval
+        if cfg.views.in_hand_source == "nvs":
+            stage_nvs(cfg)
+        stage_policy(cfg)
+        print(f"[eval] task={cfg.task.name} has no simulator: deploy it with python -m synih.deploy (docs/real_robot.md)")
     else:  # eval, all: eval builds (or reuses) everything it needs, collection included
         if stage == "all" and demos_path(cfg).exists():
             print(f"[collect] reusing {demos_path(cfg)}")

@@ -289,6 +289,24 @@ def test_condition_ablations_remove_exactly_one_input(condition):
     assert not torch.allclose(differs.token, base.token)
 
 
+def test_pose_embedding_feeds_the_pose_to_the_time_embedding_and_cfg_zeroes_it():
+    """pose_embedding: the pose changes the UNet output even through a zero-init cc_projection;
+    the unconditional branch zeroes it with the token and c_concat."""
+    model = _tiny(pose_embedding=True).eval()
+    av, _, T, fovy = _batch(2)
+    _, _, T2, _ = _batch(2, seed=1)
+    x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
+    with torch.no_grad():
+        cond, cond2 = model.encode_condition(av, T, fovy), model.encode_condition(av, T2, fovy)
+        torch.testing.assert_close(cond.token, cond2.token)  # cc_projection ignores the pose at init
+        assert not torch.allclose(model.denoise(x, t, cond), model.denoise(x, t, cond2))
+        assert cond.unconditional().pose.abs().sum() == 0
+        dropped = model.encode_condition(av, T, fovy, drop_embedding=torch.tensor([True, False]))
+        assert dropped.pose[0].abs().sum() == 0 and torch.equal(dropped.pose[1], cond.pose[1])
+        with pytest.raises(ValueError, match="pose_embedding"):
+            model.denoise(x, t, type(cond)(cond.token, cond.concat))
+
+
 def test_guidance_one_equals_conditional_and_uncond_branch_is_zeroed():
     model = _tiny().eval()
     av, _, T, fovy = _batch()

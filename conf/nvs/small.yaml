@@ -13,6 +13,7 @@ model:                   # NVSConfig overrides
   zero_terminal_snr: true
   num_inference_steps: 1
   guidance_scale: 1.0
+  pose_embedding: false  # true: the pose also enters every UNet block via the time embedding (+0.16 dB at 400 steps)
 train:                   # NVSTrainerConfig
   num_steps: 3000         # the time budget (profile) ends training first on a CPU
   time_budget_s: 600
@@ -24,6 +25,21 @@ train:                   # NVSTrainerConfig
   val_steps: 1
   checkpoint_every: 50
 sampler:
-  name: ddim
+  name: ddim             # ddim | dpm | student (the few-step student distilled from this model, nvs.distill)
   num_steps: 1
   guidance_scale: 1.0
+  guidance_steps: null   # CFG only on the first k steps (int) or this fraction of them (float); null: all
+  amp: auto              # none | bf16 | fp16 | auto: the device's fast low precision, kept only if it matches fp32
+  attention: sdpa        # sdpa (diffusers' default: torch scaled_dot_product_attention) | eager
+  compile: false         # torch.compile the UNet: true, or a mode ("reduce-overhead" = CUDA graphs on a GPU)
+distill:                 # synih.training.nvs_distill.DistillConfig (python train.py stage=distill)
+  student_steps: 1
+  teacher_steps: 50      # the teacher's sampler: 50 DDIM steps, eta 0, CFG 3 (the ZeroNVS setting)
+  teacher_guidance: 3.0
+  num_pairs: 256
+  teacher_batch_size: 32
+  num_steps: 600
+  time_budget_s: 300
+  batch_size: 16
+  lr: 1.0e-4
+  val_frames: 32

@@ -33,4 +33,4 @@ eval:
   num_seeds: 20
   repeats: 3
   max_steps: 200
-  workers: 1
+  workers: 2              # one persistent ParallelEnv of 2 workers (~1.9x the env throughput of 1)

@@ -84,6 +84,7 @@ class NVSConfig:
     train_image_encoder: bool = True  # ZeroNVS keeps CLIP frozen
     # pose
     pose_scale: float = 0.7  # ZeroNVS's precomputed_scale at inference
+    pose_embedding: bool = False  # also add a projection of the pose to the UNet's time embedding (every block)
     # what the model learns and from which inputs
     objective: Literal["diffusion", "regression"] = "diffusion"
     regression_loss: Literal["l1", "mse"] = "l1"
@@ -192,14 +193,23 @@ PRESETS: dict[str, dict] = {
 
 @dataclass
 class Condition:
-    """Conditioning of one batch: the cross-attention token [B, 1, D] and c_concat [B, C, h, w]."""
+    """Conditioning of one batch: the cross-attention token [B, 1, D], c_concat [B, C, h, w] and,
+    with ``pose_embedding``, the pose encoding [B, 19] added to the time embedding."""
 
     token: torch.Tensor
     concat: torch.Tensor
+    pose: torch.Tensor | None = None
 
     def unconditional(self) -> "Condition":
-        """ZeroNVS's unconditional branch: token and c_concat zeroed."""
-        return Condition(torch.zeros_like(self.token), torch.zeros_like(self.concat))
+        """ZeroNVS's unconditional branch: token, c_concat (and pose) zeroed."""
+        pose = None if self.pose is None else torch.zeros_like(self.pose)
+        return Condition(torch.zeros_like(self.token), torch.zeros_like(self.concat), pose)
+
+    @staticmethod
+    def cat(a: "Condition", b: "Condition") -> "Condition":
+        """Two conditions as one batch (the CFG pair)."""
+        pose = None if a.pose is None else torch.cat([a.pose, b.pose])
+        return Condition(torch.cat([a.token, b.token]), torch.cat([a.concat, b.concat]), pose)
 
 
 def _check_images(x: torch.Tensor, name: str) -> None:
@@ -253,6 +263,8 @@ class NVSModel(nn.Module):
             cross_attention_dim=config.embed_dim,
             attention_head_dim=config.unet_heads,  # diffusers' legacy name: the number of heads
             norm_num_groups=config.norm_num_groups,
+            **(dict(class_embed_type="projection", projection_class_embeddings_input_dim=POSE_DIM)
+               if config.pose_embedding else {}),
         )
         if config.latent == "vae":
             n = len(config.vae_channels)
@@ -338,7 +350,11 @@ class NVSModel(nn.Module):
         concat = self.encode_latent(x, "mode")
         if drop_concat is not None:
             concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
-        return Condition(token, concat)
+        if not self.config.pose_embedding:
+            return Condition(token, concat)
+        if drop_embedding is not None:  # the time-embedding pose is part of the dropped embedding
+            pose = torch.where(drop_embedding[:, None], torch.zeros_like(pose), pose)
+        return Condition(token, concat, pose)
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         """One UNet call on cat(x_t, c_concat): the raw prediction (eps / v / x0 per config)."""
@@ -347,7 +363,11 @@ class NVSModel(nn.Module):
             raise ValueError(f"denoise: x_t {tuple(x_t.shape)} and c_concat {tuple(cond.concat.shape)} must both be "
                              f"{expected} (model image_size {self.config.image_size})")
         t = torch.as_tensor(t, device=x_t.device).expand(x_t.shape[0])
-        return self.unet(torch.cat([x_t, cond.concat], dim=1), t, encoder_hidden_states=cond.token).sample
+        if self.config.pose_embedding and cond.pose is None:
+            raise ValueError("denoise: this model adds the pose to its time embedding (pose_embedding) but the "
+                             "Condition has no pose; build it with encode_condition")
+        return self.unet(torch.cat([x_t, cond.concat], dim=1), t, encoder_hidden_states=cond.token,
+                         class_labels=cond.pose if self.config.pose_embedding else None).sample
 
     def regress(self, cond: Condition) -> torch.Tensor:
         """The regression objective's one pass: the in-hand latent [B, C, h, w] from the condition."""
@@ -358,7 +378,7 @@ class NVSModel(nn.Module):
         if guidance_scale == 1.0 and skip_uncond_at_one:
             return self.denoise(x_t, t, cond)
         uncond = cond.unconditional()
-        both = Condition(torch.cat([cond.token, uncond.token]), torch.cat([cond.concat, uncond.concat]))
+        both = Condition.cat(cond, uncond)
         t = torch.as_tensor(t, device=x_t.device)
         t2 = torch.cat([t, t]) if t.dim() else t
         out_c, out_u = self.denoise(torch.cat([x_t, x_t]), t2, both).chunk(2)

@@ -94,6 +94,22 @@ def _logger(cfg: DictConfig, run_dir: Path, name: str, total_steps: int | None =
                      config=_plain(cfg), total_steps=total_steps)
 
 
+def train_logged(cfg: DictConfig, art, run_name: str, total_steps: int, subdir: str, train, done: str) -> None:
+    """Build artifact ``art`` by ``train(dir, logger)`` with a run logger, then print ``done``,
+    the time taken and where the model (``dir/subdir``) is."""
+
+    def build(d: Path):
+        logger = _logger(cfg, d, run_name, total_steps)
+        t0 = time.time()
+        try:
+            train(d, logger)
+        finally:
+            logger.finish()
+        print(f"{done} in {time.time() - t0:.0f} s -> {d / subdir}")
+
+    art.build(build)
+
+
 # --------------------------------------------------------------------------------- nvs
 # Sampler settings that never change the trained model (left out of its hash, so adding them kept old hashes).
 _SAMPLER_SPEED_KEYS = ("guidance_steps", "amp", "attention", "compile")
@@ -128,16 +144,9 @@ def stage_distill(cfg: DictConfig) -> Path:
         print(f"[distill] reusing {art.dir}")
         return art.dir / "nvs"
 
-    def build(d: Path):
-        logger = _logger(cfg, d, f"distill-{cfg.task.name}-{cfg.nvs.name}", distill_cfg.num_steps)
-        t0 = time.time()
-        try:
-            distill_nvs(buffer, teacher_dir, distill_cfg, d, logger=logger)
-        finally:
-            logger.finish()
-        print(f"[distill] {distill_cfg.student_steps}-step student of {teacher_dir} in {time.time() - t0:.0f} s -> {d / 'nvs'}")
-
-    art.build(build)
+    train_logged(cfg, art, f"distill-{cfg.task.name}-{cfg.nvs.name}", distill_cfg.num_steps, "nvs",
+                 lambda d, logger: distill_nvs(buffer, teacher_dir, distill_cfg, d, logger=logger),
+                 f"[distill] {distill_cfg.student_steps}-step student of {teacher_dir}")
     return art.dir / "nvs"
 
 
@@ -179,16 +188,10 @@ def stage_nvs(cfg: DictConfig) -> Path:
                                  seed=int(cfg.seed))
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
 
-    def build(d: Path):
-        logger = _logger(cfg, d, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps)
-        t0 = time.time()
-        try:
-            train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger, base_dir=base)
-        finally:
-            logger.finish()
-        print(f"[nvs] trained {cfg.nvs.name} on {cfg.task.name} in {time.time() - t0:.0f} s -> {d / 'nvs'}")
-
-    art.build(build)
+    train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs",
+                 lambda d, logger: train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger,
+                                             base_dir=base),
+                 f"[nvs] trained {cfg.nvs.name} on {cfg.task.name}")
     return art.dir / "nvs"
 
 
@@ -250,17 +253,10 @@ def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
                                 image_size=hw, pred_horizon=int(cfg.task.pred_horizon))
     trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
 
-    def build(d: Path):
-        logger = _logger(cfg, d, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}", trainer_cfg.num_steps)
-        t0 = time.time()
-        try:
-            train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,
-                         batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed))
-        finally:
-            logger.finish()
-        print(f"[policy] trained {views} {cfg.backbone.name} on {cfg.task.name} in {time.time() - t0:.0f} s -> {d / 'policy'}")
-
-    art.build(build)
+    train_logged(cfg, art, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
+                 lambda d, logger: train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,
+                                                batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed)),
+                 f"[policy] trained {views} {cfg.backbone.name} on {cfg.task.name}")
     return art.dir / "policy"
 
 

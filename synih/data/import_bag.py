@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from synih.data import schema
 from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
-from synih.data.real_episode import real_episode
+from synih.data.real_episode import print_import_summary, real_episode
 from synih.geometry import make_se3, quat_xyzw_to_matrix
 
 ENCODINGS = ("rgb8", "bgr8")
@@ -304,11 +304,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for r in reports:
-        print(f"{r['source']} -> {r['demo']}: kept {r['kept']}/{r['frames']} frames, dropped {r['dropped']}"
-              f" (beyond {cfg.tolerance_ms} ms, per topic: {r['dropped_by_topic']})")
-    print(f"wrote {a.out}")
-    return 0
+    return print_import_summary(reports, a.out, cfg.tolerance_ms, "topic")
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ import numpy as np
 from synih.data import schema
 from synih.data.calibration import Calibration, intrinsics_from_value, load_calibration, load_intrinsics
 from synih.data.hdf5 import DemoWriter
-from synih.data.real_episode import real_episode
+from synih.data.real_episode import print_import_summary, real_episode
 from synih.data.import_bag import resize_image, scale_intrinsics
 from synih.data.validate import validate_dataset
 from synih.geometry import make_se3, quat_xyzw_to_matrix
@@ -553,11 +553,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    for r in reports:
-        print(f"{r['source']} -> {r['demo']}: kept {r['kept']}/{r['frames']} frames, dropped {r['dropped']}"
-              f" (beyond {cfg.tolerance_ms} ms, per camera: {r['dropped_by_camera']})")
-    print(f"wrote {a.out}")
-    return 0
+    return print_import_summary(reports, a.out, cfg.tolerance_ms, "camera")
 
 
 if __name__ == "__main__":

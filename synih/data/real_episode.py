@@ -56,3 +56,13 @@ def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray
     ep = Episode(actions=actions, states=np.concatenate([pos, quat], -1), rewards=rewards, dones=dones, obs=obs,
                  model_file="", attrs=attrs)
     return ep, T_w_av
+
+
+def print_import_summary(reports: list[dict], out, tolerance_ms: float, per: str) -> int:
+    """The importers' CLI summary: one line per imported recording (``per``: "topic" or "camera",
+    the key ``dropped_by_<per>`` of its report), then the output path; returns exit code 0."""
+    for r in reports:
+        print(f"{r['source']} -> {r['demo']}: kept {r['kept']}/{r['frames']} frames, dropped {r['dropped']}"
+              f" (beyond {tolerance_ms} ms, per {per}: {r[f'dropped_by_{per}']})")
+    print(f"wrote {out}")
+    return 0

@@ -167,6 +167,7 @@ def evaluate_nvs(
     *,
     sampler: str = "ddim",
     eta: float | None = None,
+    guidance_steps: int | float | None = None,
     max_frames: int | None = None,
     batch_size: int = 32,
     seed: int = 0,
@@ -217,7 +218,7 @@ def evaluate_nvs(
         av, ih, T, fovy = (x.to(device) for x in nvs_batch(frames[i : i + batch_size]))
         with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
             syn = model.sample(av, T, fovy, num_steps=num_steps, guidance_scale=guidance_scale, generator=gen,
-                               sampler=sampler, eta=eta, out_hw=tuple(ih.shape[-2:]))
+                               sampler=sampler, eta=eta, guidance_steps=guidance_steps, out_hw=tuple(ih.shape[-2:]))
         av_resized = F.interpolate(av.float(), size=tuple(ih.shape[-2:]), mode="bilinear", antialias=True,
                                    align_corners=False).round().clamp(0, 255).to(torch.uint8)
         preds = {"nvs": syn, "av_resized": av_resized, "mean_train_ih": mean_ih.to(device).expand_as(ih)}

@@ -332,7 +332,8 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
         model = load_nvs(stage_distill(cfg))  # given the teacher: evaluate the student the sampler names
     kw = synthesis_kwargs(sampler)
     m = evaluate_nvs(model, buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
-                     sampler=kw["sampler"], max_frames=int(cfg.eval.nvs_frames), latency_steps=(), lpips=False)
+                     sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
+                     latency_steps=(), lpips=False)
     nvs = m["metrics"]["nvs"]
     return {"psnr": nvs["psnr"], "ssim": nvs["ssim"], "psnr_mask": nvs["psnr_mask"], "ssim_mask": nvs["ssim_mask"],
             "baselines": {k: v for k, v in m["metrics"].items() if k != "nvs"}, "frames": m["frames"],

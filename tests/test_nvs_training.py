@@ -174,6 +174,16 @@ def test_evaluate_nvs_reports_metrics_baselines_and_latency(buffer):
     assert "| NVS model |" in format_tables(res) and "| DDIM steps |" in format_tables(res)
 
 
+def test_evaluate_nvs_passes_the_guidance_interval(buffer):
+    """guidance_steps=0 under guidance 3 scores exactly like no guidance; full CFG differs."""
+    model = _tiny_model().eval()
+    kw = dict(num_steps=2, max_frames=4, amp="none", latency_steps=(), lpips=False)
+    plain = evaluate_nvs(model, buffer, "valid", guidance_scale=1.0, **kw)["metrics"]["nvs"]
+    none = evaluate_nvs(model, buffer, "valid", guidance_scale=3.0, guidance_steps=0, **kw)["metrics"]["nvs"]
+    full = evaluate_nvs(model, buffer, "valid", guidance_scale=3.0, **kw)["metrics"]["nvs"]
+    assert none == plain and full != plain
+
+
 def test_timed_sample_equals_sample(buffer):
     model = _tiny_model().eval()
     av, _, T, fovy = nvs_batch(buffer.frames("valid")[:3].apply(lambda x: x.as_subclass(torch.Tensor)))

@@ -143,6 +143,17 @@ def relative_pose_from_gripper(T_w_av, T_w_gripper_t, T_gripper_ih):
     return compose(invert_se3(T_w_av), T_w_gripper_t, T_gripper_ih)
 
 
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world pose [4, 4] in OpenCV axes (z forward, y down) of a camera at ``eye``
+    looking at ``target`` (numpy); ``up`` must not be parallel to the viewing direction."""
+    eye = np.asarray(eye, dtype=np.float64)
+    z = np.asarray(target, dtype=np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    return make_se3(np.stack([x, np.cross(z, x), z], -1), eye)
+
+
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """Unit quaternions [N, 4] in (x, y, z, w) order with w >= 0 from rotation matrices [N, 3, 3] (numpy)."""
     from scipy.spatial.transform import Rotation

@@ -109,3 +109,14 @@ def test_non_se3_input_is_rejected_with_its_name(bad, message):
     assert str(err.value).startswith("T_gripper->IH:")
     with pytest.raises(ValueError, match="T_gripper->IH"):
         G.relative_pose_from_gripper(np.eye(4), np.eye(4)[None], bad)
+
+
+def test_look_at_points_the_optical_axis_at_the_target():
+    eye, target = np.array([1.2, 0.1, 1.0]), np.array([0.2, 0.0, 0.3])
+    T = G.look_at(eye, target)
+    G.check_se3(T, "look_at")
+    np.testing.assert_allclose(T[:3, 3], eye)
+    target_in_cam = G.invert_se3(T) @ np.append(target, 1.0)
+    np.testing.assert_allclose(target_in_cam[:2], 0.0, atol=1e-12)  # on the optical axis (OpenCV z)
+    assert target_in_cam[2] == pytest.approx(np.linalg.norm(target - eye))
+    assert (T[:3, :3].T @ np.array([0.0, 0.0, 1.0]))[1] < 0  # world up is image up (y down)

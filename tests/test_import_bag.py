@@ -11,7 +11,7 @@ import pytest
 from synih.data.calibration import load_calibration, project, reprojection_error
 from synih.data.import_bag import ImportConfig, Topics, import_bags, main
 from synih.data.validate import validate_dataset
-from synih.geometry import invert_se3, make_se3, quat_xyzw_to_matrix, relative_pose
+from synih.geometry import invert_se3, look_at, make_se3, quat_xyzw_to_matrix, relative_pose
 
 from rosbags.typesys import Stores, get_typestore
 
@@ -26,13 +26,6 @@ def rot(axis, deg):
     return quat_xyzw_to_matrix(q)
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)):
-    """Camera-to-world pose, OpenCV axes, camera at ``eye`` looking at ``target``."""
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    return make_se3(np.stack([x, np.cross(z, x), z], -1), np.asarray(eye, float))
 
 
 T_W_AV = look_at(np.array([1.2, 0.1, 1.0]), [0.1, 0.0, 0.2])

@@ -15,7 +15,7 @@ import pytest
 from synih.data.import_bag import resize_image
 from synih.data.import_lerobot import FKSource, LeRobotImportConfig, PoseSource, import_lerobot, main
 from synih.data.validate import validate_dataset
-from synih.geometry import invert_se3, make_se3, quat_xyzw_to_matrix, relative_pose
+from synih.geometry import invert_se3, look_at, make_se3, quat_xyzw_to_matrix, relative_pose
 
 FPS = 10
 LENGTHS = (4, 3, 5)  # frames per episode
@@ -68,12 +68,6 @@ def gripper_pose(g):
             @ trans(0.1, 0, 0) @ make_se3(rot([1, 0, 0], np.pi), np.zeros(3)))
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)):
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    return make_se3(np.stack([x, np.cross(z, x), z], -1), np.asarray(eye, float))
 
 
 T_W_AV = look_at(np.array([1.2, 0.1, 1.0]), [0.2, 0.0, 0.3])

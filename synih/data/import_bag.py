@@ -41,7 +41,7 @@ import torch.nn.functional as F
 from synih.data import schema
 from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
-from synih.data.real_episode import print_import_summary, real_episode
+from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
 from synih.geometry import make_se3, quat_xyzw_to_matrix
 
 ENCODINGS = ("rgb8", "bgr8")
@@ -73,12 +73,7 @@ class ImportConfig:
     env_name: str = "real_robot"
 
     def __post_init__(self):
-        if len(self.size) != 2 or min(self.size) < 1:
-            raise ValueError(f"size={self.size}: expected (H, W) with positive ints")
-        if not self.tolerance_ms > 0:
-            raise ValueError(f"tolerance_ms={self.tolerance_ms}: expected > 0")
-        if not self.pos_scale > 0:
-            raise ValueError(f"pos_scale={self.pos_scale}: expected > 0")
+        check_import_settings(self.size, self.tolerance_ms, self.pos_scale)
 
 
 def _stamp_ns(msg) -> int:

@@ -54,7 +54,7 @@ import numpy as np
 from synih.data import schema
 from synih.data.calibration import Calibration, intrinsics_from_value, load_calibration, load_intrinsics
 from synih.data.hdf5 import DemoWriter
-from synih.data.real_episode import print_import_summary, real_episode
+from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
 from synih.data.import_bag import resize_image, scale_intrinsics
 from synih.data.validate import validate_dataset
 from synih.geometry import make_se3, quat_xyzw_to_matrix
@@ -122,12 +122,7 @@ class LeRobotImportConfig:
     env_name: str = "real_robot"
 
     def __post_init__(self):
-        if len(self.size) != 2 or min(self.size) < 1:
-            raise ValueError(f"size={self.size}: expected (H, W) with positive ints")
-        if not self.tolerance_ms > 0:
-            raise ValueError(f"tolerance_ms={self.tolerance_ms}: expected > 0")
-        if not self.pos_scale > 0:
-            raise ValueError(f"pos_scale={self.pos_scale}: expected > 0")
+        check_import_settings(self.size, self.tolerance_ms, self.pos_scale)
         if self.pose is not None and self.fk is not None:
             raise ValueError("give the gripper pose either by --pose-key or by --mjcf/--joint-key, not both")
         if len(self.gripper_names) > 2:

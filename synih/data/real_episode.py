@@ -15,6 +15,16 @@ from synih.data.hdf5 import Episode
 from synih.geometry import calibrate_world_to_av, matrix_to_quat_xyzw, relative_pose_from_gripper
 
 
+def check_import_settings(size, tolerance_ms: float, pos_scale: float) -> None:
+    """The importers' shared settings: image (H, W), frame-matching tolerance, metres per action unit."""
+    if len(size) != 2 or min(size) < 1:
+        raise ValueError(f"size={size}: expected (H, W) with positive ints")
+    if not tolerance_ms > 0:
+        raise ValueError(f"tolerance_ms={tolerance_ms}: expected > 0")
+    if not pos_scale > 0:
+        raise ValueError(f"pos_scale={pos_scale}: expected > 0")
+
+
 def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray, qpos: np.ndarray | None,
                  K_av: np.ndarray, K_ih: np.ndarray, calib: Calibration, T_w_av: np.ndarray | None,
                  pos_scale: float, source: str, frame_labels, attrs: dict) -> tuple[Episode, np.ndarray]:

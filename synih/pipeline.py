@@ -320,18 +320,15 @@ def stage_eval(cfg: DictConfig) -> Path:
 
 
 def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
-    """Held-out PSNR / SSIM of the synthesizer (whole frame and the pixels that vary across the
-    dataset) and of its two baselines (agent view resized, mean training in-hand image)."""
+    """Held-out PSNR / SSIM of the synthesizer in ``nvs_dir`` (``synthesizer_dir(cfg)``: the
+    student when the sampler names it) on the whole frame and the pixels that vary across the
+    dataset, and of its two baselines (agent view resized, mean training in-hand image)."""
     from synih.modules.nvs import load_nvs
     from synih.nvs_eval import evaluate_nvs
 
     buffer, _ = _buffer(cfg)
-    sampler = dict(_plain(cfg.nvs.sampler) or {})
-    model = load_nvs(nvs_dir)
-    if sampler.get("name") == "student" and not model.config.name.endswith("_student"):
-        model = load_nvs(stage_distill(cfg))  # given the teacher: evaluate the student the sampler names
-    kw = synthesis_kwargs(sampler)
-    m = evaluate_nvs(model, buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
+    kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
+    m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
                      latency_steps=(), lpips=False)
     nvs = m["metrics"]["nvs"]

@@ -18,8 +18,11 @@ overrides> hydra.run.dir=OUT/NAME/<job>``, one after the other; your overrides a
 and may not set what the sweep varies (views, or a key two variants set differently). train.py
 caches every model by the config that made it, so the jobs of a sweep (and of the main run) share
 what they have in common. A job whose ``results.json`` exists and whose recorded overrides
-(Hydra's ``.hydra/overrides.yaml``) match is skipped, so a killed sweep resumes; ``--force``
-reruns. Finally ``OUT/NAME/results.md``, ``results.csv``, ``results.png`` (grouped bars of success
+(Hydra's ``.hydra/overrides.yaml``) match is skipped, so a killed sweep resumes; a job whose
+config equals a finished job of another sweep under ``OUT`` (e.g. the default arm they share)
+copies its ``results.json`` (``reused_from`` says whose); ``--force`` reruns. The table lists
+every variant done so far (runs of ``--only`` subsets add up) and the overrides a job ran with
+beyond its variant's. Finally ``OUT/NAME/results.md``, ``results.csv``, ``results.png`` (grouped bars of success
 per view config, or for ``plot: line`` success vs rotation and vs translation error; NVS PSNR /
 SSIM are the held-out offline metrics, on exact poses) and ``nvs_grid.png`` if the sweep has a
 ``grid``.
@@ -197,10 +200,51 @@ def is_done(job: Job, run_dir: Path) -> bool:
     return list(OmegaConf.load(recorded)) == list(job.overrides)
 
 
-def run_job(job: Job, run_dir: Path, force: bool = False) -> Path:
-    """Run ``job`` into ``run_dir`` unless it is done; returns its results.json."""
+def _saved_config(run_dir: Path):
+    from omegaconf import OmegaConf
+
+    saved = run_dir / ".hydra" / "config.yaml"
+    return OmegaConf.to_container(OmegaConf.load(saved), resolve=False) if saved.is_file() else None
+
+
+def finished_twin(job: Job, run_dir: Path, out_root: Path) -> Path | None:
+    """A finished job directory under ``out_root/<sweep>/<job>/`` (any sweep) whose saved config
+    equals the one ``job`` would run with, or None: e.g. the default arm shared by two sweeps."""
+    from omegaconf import OmegaConf
+
+    want = OmegaConf.to_container(compose_config(job.overrides), resolve=False)
+    for results in sorted(Path(out_root).glob("*/*/results.json")):
+        other = results.parent
+        if other.resolve() != Path(run_dir).resolve() and _saved_config(other) == want:
+            return other
+    return None
+
+
+def reuse_twin(job: Job, run_dir: Path, twin: Path) -> None:
+    """Copy ``twin``'s results.json and saved config into ``run_dir``, recording ``job``'s own
+    overrides (so the job counts as done) and where the results came from (``reused_from``)."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    hydra_dir = run_dir / ".hydra"
+    hydra_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(twin / ".hydra" / "config.yaml", hydra_dir / "config.yaml")
+    OmegaConf.save(OmegaConf.create(list(job.overrides)), hydra_dir / "overrides.yaml")
+    (run_dir / "reused_from").write_text(f"{twin.resolve()}\n")
+    tmp = run_dir / f".results.json.{os.getpid()}.tmp"
+    shutil.copyfile(twin / "results.json", tmp)
+    os.replace(tmp, run_dir / "results.json")  # last: the job counts as done once everything is there
+
+
+def run_job(job: Job, run_dir: Path, force: bool = False, out_root: Path | None = None) -> Path:
+    """Run ``job`` into ``run_dir`` unless it is done; returns its results.json. Unless ``force``,
+    a finished job with the same config under ``out_root`` (another sweep's) is reused instead."""
     if not force and is_done(job, run_dir):
         print(f"[ablate] {job.name}: done, reusing {run_dir / 'results.json'}")
+    elif not force and out_root is not None and (twin := finished_twin(job, run_dir, out_root)) is not None:
+        reuse_twin(job, run_dir, twin)
+        print(f"[ablate] {job.name}: same config as {twin}, reusing its results.json")
     else:
         _train(job.command(run_dir), job.name)
     path = run_dir / "results.json"
@@ -230,13 +274,18 @@ def read_results(path: Path) -> dict:
 
 
 def result_rows(jobs: list[Job], root: Path) -> list[dict]:
-    """One flat row per job with a ``root/<job>/results.json`` (jobs not run yet are left out)."""
+    """One flat row per job with a ``root/<job>/results.json`` (jobs not run yet are left out);
+    ``overrides`` are those the job ran with (Hydra's record), less ``threads=1`` and ``views``."""
+    from omegaconf import OmegaConf
+
     rows = []
     for job in jobs:
         path = Path(root) / job.name / "results.json"
         if not path.is_file():
             continue
         r = read_results(path)
+        recorded = Path(root) / job.name / ".hydra" / "overrides.yaml"
+        overrides = [str(o) for o in OmegaConf.load(recorded)] if recorded.is_file() else list(job.overrides)
         two = r.get("protocols", {}).get("two_stage") or {}
         nvs = r.get("nvs") or {}
         noise = r.get("pose_noise") or {}
@@ -247,6 +296,7 @@ def result_rows(jobs: list[Job], root: Path) -> list[dict]:
             "psnr": nvs.get("psnr"), "ssim": nvs.get("ssim"), "ms_per_frame": nvs.get("ms_per_frame"),
             "rot_deg": noise.get("rot_deg"), "trans_mm": noise.get("trans_mm"),
             "seeds": len(r["seeds"]), "repeats": r.get("repeats"),
+            "overrides": [o for o in overrides if o != "threads=1" and not o.startswith("views=")],
         })  # fmt: skip
     return rows
 
@@ -255,11 +305,21 @@ def _pm(mean, std) -> str:
     return "–" if mean is None else f"{mean:.2f} ± {std:.2f}"
 
 
+def extra_overrides(ablation: Ablation, row: dict) -> list[str]:
+    """The overrides a row's job ran with beyond its variant's (e.g. ``eval.num_seeds=10``)."""
+    own = {override_key(o) for o in ablation.variants.get(row["variant"], ())}
+    return [o for o in row["overrides"] if override_key(o) not in own]
+
+
 def format_table(ablation: Ablation, rows: list[dict]) -> str:
     """Markdown: one row per job, success (direct, two-stage) and the NVS metrics where present."""
     pose = ablation.plot == "line"
     head = ["variant", "views"] + (["rotation (deg)", "translation (mm)"] if pose else [])
     head += ["success", "two-stage", "NVS PSNR / SSIM", "NVS ms/frame"]
+    extra = {r["job"]: extra_overrides(ablation, r) for r in rows}
+    common = [o for o in next(iter(extra.values()), []) if all(o in e for e in extra.values())]
+    extra = {job: [o for o in e if o not in common] for job, e in extra.items()}
+    head += ["other overrides"] if any(extra.values()) else []
     lines = [f"**{ablation.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["variant"], VIEW_LABELS.get(r["views"], r["views"])]
@@ -268,14 +328,16 @@ def format_table(ablation: Ablation, rows: list[dict]) -> str:
         cells += [_pm(r["success_mean"], r["success_std"]), _pm(r["two_stage_mean"], r["two_stage_std"]),
                   "–" if r["psnr"] is None else f"{r['psnr']:.2f} dB / {r['ssim']:.3f}",
                   "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"]
+        cells += [" ".join(f"`{o}`" for o in extra[r["job"]]) or "–"] if any(extra.values()) else []
         lines.append("| " + " | ".join(cells) + " |")
     sizes = sorted({(r["seeds"], r["repeats"]) for r in rows})
     lines += ["", "success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sizes)]
+    lines += [f"every job ran with {' '.join(f'`{o}`' for o in common)}"] if common else []
     return "\n".join(lines)
 
 
 CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_stage_mean", "two_stage_std", "psnr", "ssim",
-              "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats")
+              "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
@@ -284,7 +346,7 @@ def write_csv(rows: list[dict], path: Path) -> None:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in CSV_FIELDS})
+            w.writerow({k: "" if r[k] is None else " ".join(r[k]) if k == "overrides" else r[k] for k in CSV_FIELDS})
     os.replace(tmp, path)
 
 
@@ -409,8 +471,8 @@ def main(argv=None) -> None:
         base_dir = base_synthesizer(ablation, args.overrides)
     jobs = ablation.jobs(args.overrides, base_dir=base_dir, only=only)
     for job in jobs:
-        run_job(job, root / job.name, force=args.force)
-    written = report(ablation, jobs, root)
+        run_job(job, root / job.name, force=args.force, out_root=root.parent)
+    written = report(ablation, ablation.jobs(args.overrides), root)  # every variant done so far, run now or before
     if ablation.grid and all(v in {j.variant for j in jobs} for v in ablation.grid):
         import torch
 

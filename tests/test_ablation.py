@@ -6,6 +6,7 @@ plots, NVS image grid) from results files written by the real results builder.""
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -198,6 +199,30 @@ def test_a_job_counts_as_done_only_with_results_and_the_same_overrides(tmp_path)
     assert not is_done(Job("a-av", "a", "av", ("threads=1", "views=av", "profile=smoke")), tmp_path)
 
 
+def test_a_job_with_the_config_of_another_sweeps_finished_job_reuses_its_results(tmp_path, monkeypatch):
+    import synih.ablate as ablate
+    from omegaconf import OmegaConf
+
+    ran = []
+    monkeypatch.setattr(ablate, "_train", lambda cmd, what: ran.append(what))
+    finished = tmp_path / "nvs_objective" / "diffusion-av_synih"  # `nvs=small` is the default: same config
+    (finished / ".hydra").mkdir(parents=True)
+    OmegaConf.save(compose_config(["threads=1", "nvs=small", "views=av_synih"]), finished / ".hydra" / "config.yaml")
+    write_results(finished, {"views": "av_synih", "success_rate_mean": 0.5})
+    same = Job("full-av_synih", "full", "av_synih", ("threads=1", "views=av_synih"))
+    run_dir = tmp_path / "nvs_inputs" / same.name
+    ablate.run_job(same, run_dir, out_root=tmp_path)
+    assert ran == [] and json.loads((run_dir / "results.json").read_text())["success_rate_mean"] == 0.5
+    assert (run_dir / "reused_from").read_text().strip() == str(finished.resolve()) and is_done(same, run_dir)
+    other = Job("pose_only-av_synih", "pose_only", "av_synih",
+                ("threads=1", "++nvs.model.condition=pose_only", "views=av_synih"))
+    with pytest.raises(RuntimeError, match="wrote no"):  # a different config runs train.py (here: a no-op)
+        ablate.run_job(other, tmp_path / "nvs_inputs" / other.name, out_root=tmp_path)
+    with pytest.raises(RuntimeError, match="wrote no"):
+        ablate.run_job(same, tmp_path / "nvs_inputs" / "forced", force=True, out_root=tmp_path)
+    assert ran == ["pose_only-av_synih", "full-av_synih"]
+
+
 # ------------------------------------------------------------------------------------ reports
 def write_job(root, job: str, views: str, direct, av_only=None, nvs=None, **extra) -> None:
     seeds = list(range(len(direct)))
@@ -225,7 +250,7 @@ def test_calibration_report_table_csv_and_line_plot(tmp_path):
     assert "| exact | AV+Syn-IH | 0 | 0 | 0.50 ± 0.00 | 0.75 ± 0.25 | 20.00 dB / 0.800 | 5.0 |" in table
     assert "| rot1deg | AV+Syn-IH | 1 | 0 | 1.00 ± 0.00 | 1.00 ± 0.00 |" in table
     assert "| trans5mm | AV+Syn-IH | 0 | 5 | 0.25 ± 0.25 | 0.50 ± 0.50 |" in table
-    assert "rot2deg" not in table and "2 seeds x 2 repeats" in table
+    assert "rot2deg" not in table and "2 seeds x 2 repeats" in table and "other overrides" not in table
     rows = list(csv.DictReader(open(tmp_path / "results.csv")))
     assert [r["job"] for r in rows] == ["exact-av_synih", "rot1deg-av_synih", "trans5mm-av_synih"]
     assert float(rows[2]["success_mean"]) == 0.25 and float(rows[2]["trans_mm"]) == 5.0 and float(rows[0]["psnr"]) == 20.0
@@ -248,6 +273,23 @@ def test_view_sweep_report_has_grouped_bars_per_view_config(tmp_path):
     assert_png(tmp_path / "results.png")
     with pytest.raises(FileNotFoundError, match="no results.json"):
         report(ablation, ablation.jobs(), tmp_path / "empty")
+
+
+def test_the_table_names_the_overrides_a_job_ran_with_beyond_its_variants(tmp_path):
+    ablation = load_ablation("nvs_inputs")
+    ran = {"full-av_synih": ["eval.num_seeds=10"],
+           "pose_only-av_synih": ["++nvs.model.condition=pose_only", "eval.num_seeds=10", "nvs.train.num_steps=2000"]}
+    for job, overrides in ran.items():
+        write_job(tmp_path, job, "av_synih", [[1, 0]], av_only=[[0, 0]], nvs={"psnr": 19.0, "ssim": 0.7, "ms_per_frame": 3.0})
+        (tmp_path / job / ".hydra").mkdir()
+        (tmp_path / job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["threads=1", *overrides, "views=av_synih"]))
+    report(ablation, ablation.jobs(), tmp_path)
+    table = (tmp_path / "results.md").read_text()
+    assert "| full | AV+Syn-IH | 0.50 ± 0.50 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 | – |" in table
+    assert "| pose_only | AV+Syn-IH | 0.50 ± 0.50 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 | `nvs.train.num_steps=2000` |" in table
+    assert "every job ran with `eval.num_seeds=10`" in table
+    rows = list(csv.DictReader(open(tmp_path / "results.csv")))
+    assert rows[1]["overrides"] == "++nvs.model.condition=pose_only eval.num_seeds=10 nvs.train.num_steps=2000"
 
 
 def _rows(ablation, root):

@@ -1,8 +1,8 @@
 """Closed-loop evaluation of a trained policy: success per (seed, repeat) on a TorchRL env.
 
-The env is ``TransformedEnv(base, Compose(in-hand source?, frame recorder?, obs_history_transforms,
-chunk_executor))`` with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after
-the other) or one ``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
+The env is ``TransformedEnv(base, Compose(per-step in-hand source?, frame recorder?,
+obs_history_transforms, chunk_executor, synthesis?))`` (synthesis runs once per policy query)
+with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after the other) or one ``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
 A trial is defined the same way on both paths, so its result does not depend on ``workers``:
 
 - every env is built from the same ``env_config`` (its ``seed`` fixes the model, e.g. object
@@ -43,6 +43,7 @@ from synih import keys
 from synih.envs import EnvConfig, make_env
 from synih.modules.policy import VisuomotorPolicy, load_policy
 from synih.modules.policy_module import PolicyActor, chunk_executor, obs_history_transforms
+from synih.transforms import SynthesizeInHand
 from synih.video import FrameRecorder, write_mp4
 
 log = logging.getLogger("synih")
@@ -134,21 +135,43 @@ class StepInputWithout(Transform):
         return tensordict.exclude(*self.dropped)
 
 
+def split_in_hand_source(source: Transform | None) -> tuple[list[Transform], list[SynthesizeInHand]]:
+    """The in-hand source's transforms (one, or a Compose) as (per env step, once per query):
+    synthesis transforms run once per policy query, the rest (e.g. PerturbPose) at every step."""
+    parts = [] if source is None else list(source.transforms) if isinstance(source, Compose) else [source]
+    for t in parts:
+        t.reset_parent()
+    return [t for t in parts if not isinstance(t, SynthesizeInHand)], [t for t in parts if isinstance(t, SynthesizeInHand)]
+
+
 def make_eval_env(
     policy: VisuomotorPolicy, base: EnvBase, in_hand_transform_factory: Callable[[], Transform] | None = None,
     recorder: FrameRecorder | None = None,
 ) -> TransformedEnv:
-    """The policy's env: optional in-hand source, optional frame recorder, observation history,
-    chunk execution (the recorder sits before it, so it sees every env step).
+    """The policy's env: per-step in-hand source transforms, optional frame recorder, observation
+    history, chunk execution, then the synthesis transforms: they run once per query, on the
+    stacked window of their inputs (``obs_horizon`` frames each of the agent view, T_AV->IH and
+    fovy), not at every env step. The recorder sits before the chunk executor, so it sees every
+    env step; the synthesized panels it shows are those of the last query (what the policy read).
 
     Checks that the env provides every key the policy reads (e.g. the in-hand image: rendered,
     or written by the transform) and raises a one-line ValueError naming the missing ones.
     """
-    parts = [StepInputWithout(PolicyActor(policy).in_keys)]
-    parts += [in_hand_transform_factory()] if in_hand_transform_factory is not None else []
+    per_step, on_query = split_in_hand_source(in_hand_transform_factory() if in_hand_transform_factory else None)
+    written = {k for t in on_query for k in t.module.out_keys}
+    read = [k for t in on_query for k in t.module.in_keys]
+    images = [k for k in policy.config.image_keys if k not in written]
+    images += [k for k in read if k == keys.AV_IMAGE and k not in images]
+    spec = base.observation_spec
+    extra = {k: len(spec[k].shape) - base.batch_dims for k in dict.fromkeys(read) if k not in images and k in spec.keys(True, True)}
+    parts = [StepInputWithout([*PolicyActor(policy).in_keys, *images, *extra]), *per_step]
+    if recorder is not None:
+        recorder.hold(written)
     parts += [recorder] if recorder is not None else []
+    parts += [obs_history_transforms(policy.config, images, extra), chunk_executor(), *on_query]
+    parts += [recorder.tap()] if recorder is not None and recorder.held else []
     # a TransformedEnv base (e.g. real_in_hand_env) is unwrapped: its transforms run first
-    env = TransformedEnv(base, Compose(*parts, obs_history_transforms(policy.config), chunk_executor()), auto_unwrap=True)
+    env = TransformedEnv(base, Compose(*parts), auto_unwrap=True)
     have = set(env.observation_spec.keys(include_nested=True, leaves_only=True))
     missing = [k for k in PolicyActor(policy).in_keys if k not in have]
     if recorder is not None:

@@ -1,9 +1,13 @@
 """The in-hand synthesis transform: the NVS module run on environment observations.
 
-``SynthesizeInHand`` is TorchRL's ``ModuleTransform`` around an ``NVSModule``: on every step and
-reset it reads the agent-view image, T_AV->IH and the AV fovy and writes the synthesized in-hand
-image under keys.IH_IMAGE (the key the policy reads), declared in the observation spec as uint8
-[*batch, 3, H, W]. A batched env's observations go through the model as one batch; no_grad.
+``SynthesizeInHand`` is TorchRL's ``ModuleTransform`` around an ``NVSModule``: on every call
+(step and reset) it reads the agent-view image, T_AV->IH and the AV fovy and writes the
+synthesized in-hand image under keys.IH_IMAGE (the key the policy reads), declared in the
+observation spec as uint8 [*batch, *window, 3, H, W]. The evaluation places it after the chunk
+executor, so it runs once per policy query on the stacked observation window ([*batch,
+obs_horizon, ...]); the frames of all envs and window slots go through the model as one batch
+(no_grad), and a frame whose inputs equal one of the previous call's is reused, not synthesized
+again (a window that overlaps the last query's, or the reset's repeated padding frames).
 ``PerturbPose`` (issue 10's calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
 per episode before the synthesis transform reads it.
 """
@@ -14,7 +18,7 @@ import math
 import time
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite
 from torchrl.envs.transforms import ModuleTransform, Transform
 
@@ -27,6 +31,8 @@ class SynthesizeInHand(ModuleTransform):
     """Write NVS(AV image, T_AV->IH, fovy) to the module's out key on step and reset.
 
     device: where the NVS model runs (observations are moved there and results moved back).
+    ``frames`` / ``seconds`` count the frames actually synthesized (reused ones excluded) and the
+    wall time of the calls; ``served`` counts every frame written.
     """
 
     def __init__(self, nvs: NVSModule, device: torch.device | str | None = None):
@@ -35,14 +41,35 @@ class SynthesizeInHand(ModuleTransform):
         if device is not None:
             nvs.model.to(device)
         super().__init__(module=nvs, no_grad=True, observation_spec_transform=self._add_spec)
-        self.frames, self.seconds = 0, 0.0  # synthesized frames and wall time spent on them
+        self.frames, self.served, self.seconds = 0, 0, 0.0
+        self._previous: dict[bytes, torch.Tensor] = {}  # the last call's frames by their inputs
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         t0 = time.perf_counter()
-        out = super()._call(next_tensordict)
+        av_key, pose_key, fov_key = self.module.in_keys
+        av, pose, fov = (next_tensordict.get(k) for k in self.module.in_keys)
+        lead = av.shape[:-3]
+        av, pose, fov = av.reshape(-1, *av.shape[-3:]), pose.reshape(-1, 4, 4), fov.reshape(lead.numel(), -1)
+        signatures = [b"".join(t[i].cpu().numpy().tobytes() for t in (av, pose, fov)) for i in range(len(av))]
+        known, todo = dict(self._previous), []
+        for i, sig in enumerate(signatures):
+            if sig not in known:
+                known[sig] = None
+                todo.append(i)
+        if todo:
+            idx = torch.tensor(todo, device=av.device)
+            batch = TensorDict({av_key: av[idx], pose_key: pose[idx], fov_key: fov[idx]}, batch_size=[len(todo)])
+            with torch.no_grad():
+                new = self.module(batch).get(self.module.out_keys[0])
+            for j, i in enumerate(todo):
+                known[signatures[i]] = new[j]
+        out = torch.stack([known[sig] for sig in signatures])
+        self._previous = {sig: known[sig] for sig in signatures}
+        next_tensordict.set(self.module.out_keys[0], out.reshape(*lead, *out.shape[-3:]))
         self.seconds += time.perf_counter() - t0
-        self.frames += max(next_tensordict.numel(), 1)
-        return out
+        self.frames += len(todo)
+        self.served += len(signatures)
+        return next_tensordict
 
     def _add_spec(self, observation_spec: Composite) -> Composite:
         av_key, pose_key, fov_key = self.module.in_keys
@@ -61,7 +88,7 @@ class SynthesizeInHand(ModuleTransform):
 
     @property
     def ms_per_frame(self) -> float:
-        """Mean synthesis latency so far (model + transfers), per frame of the batch."""
+        """Mean synthesis latency so far (model + transfers + reuse lookups), per synthesized frame."""
         return 1000.0 * self.seconds / max(self.frames, 1)
 
 

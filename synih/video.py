@@ -1,10 +1,10 @@
 """Rollout videos: the camera panels of each env step side by side, written as mp4 with PyAV.
 
 :class:`FrameRecorder` is an env transform placed before the chunk executor (``MultiAction``), so
-it sees every env step, not only the policy queries. Per env row it keeps one frame
-uint8 [H, W * len(panels), 3] per step of the row's first episode (reset frame included) and
-stops at the row's first ``done``. :func:`write_mp4` encodes such frames (H.264, yuv420p)
-atomically: a reader never sees a partial file.
+it sees every env step, not only the policy queries (panels made once per query come from its
+tap). Per env row it keeps one frame uint8 [H, W * len(panels), 3] per step of the row's
+first episode (reset frame included) and stops at the row's first ``done``. :func:`write_mp4`
+encodes such frames (H.264, yuv420p) atomically: a reader never sees a partial file.
 """
 
 from __future__ import annotations
@@ -43,7 +43,10 @@ class FrameRecorder(Transform):
 
     ``frames[b]`` is row b's list of frames (see the module docstring); a full reset starts new
     recordings, a partial reset (``"_reset"`` mask, an auto-reset after done) is ignored. Reads
-    only: no key or spec changes.
+    only: no key or spec changes. Panels made once per policy query, after the chunk executor
+    (the in-hand view synthesized on query), are ``hold``-ed: the recorder's ``tap()``, placed
+    after their transform, hands it each query's value (the window's latest frame), which the
+    frames show until the next query, i.e. the view the policy last read.
     """
 
     def __init__(self, panels: Sequence[NestedKey]):
@@ -51,23 +54,58 @@ class FrameRecorder(Transform):
         if not panels:
             raise ValueError("FrameRecorder: expected at least one panel key")
         super().__init__(in_keys=panels, out_keys=[])
-        self.frames: list[list[np.ndarray]] = []
+        self.held: list[NestedKey] = []
+        self._steps: list[list[dict]] = []  # per row, per env step: {panel key: uint8 [3, H, W]}
         self._live: list[bool] = []
 
-    def _record(self, td: TensorDictBase) -> None:
-        rows = [td] if td.batch_dims == 0 else list(td.unbind(0))
+    def hold(self, keys: Sequence[NestedKey]) -> None:
+        """Panels among ``keys`` come from ``tap()`` at each query instead of every env step."""
+        keys = set(keys)
+        self.held = [k for k in self.in_keys if k in keys]
+
+    def tap(self) -> "HeldPanels":
+        return HeldPanels(self)
+
+    @property
+    def frames(self) -> list[list[np.ndarray]]:
+        out = []
+        for steps in self._steps:
+            held, frames = {}, []
+            for step in steps:
+                held.update({k: step[k] for k in self.held if k in step})
+                missing = [k for k in self.in_keys if k not in step and k not in held]
+                if missing:
+                    raise KeyError(f"FrameRecorder: no {missing} was recorded (hold()-ed panels need the tap())")
+                frames.append(side_by_side([step[k] if k in step else held[k] for k in self.in_keys]))
+            out.append(frames)
+        return out
+
+    @staticmethod
+    def _rows(td: TensorDictBase) -> list[TensorDictBase]:
         if td.batch_dims > 1:
             raise ValueError(f"FrameRecorder: expected batch_size [] or [B], got {tuple(td.batch_size)}")
-        for b, row in enumerate(rows):
+        return [td] if td.batch_dims == 0 else list(td.unbind(0))
+
+    def _record(self, td: TensorDictBase) -> None:
+        per_step = [k for k in self.in_keys if k not in self.held]
+        for b, row in enumerate(self._rows(td)):
             if not self._live[b]:
                 continue
-            missing = [k for k in self.in_keys if k not in row.keys(True, True)]
+            missing = [k for k in per_step if k not in row.keys(True, True)]
             if missing:
                 raise KeyError(f"FrameRecorder: the env step has no {missing} to record")
-            self.frames[b].append(side_by_side([row.get(k) for k in self.in_keys]))
+            self._steps[b].append({k: row.get(k) for k in per_step})
             done = row.get("done", None)
             if done is not None and bool(done.any()):
                 self._live[b] = False
+
+    def _attach(self, td: TensorDictBase) -> None:
+        """Give the held panels of each live row's latest step this query's values."""
+        for b, row in enumerate(self._rows(td)):
+            if b < len(self._live) and self._live[b] and self._steps[b]:
+                for k in self.held:
+                    v = row.get(k)
+                    self._steps[b][-1][k] = v[-1] if v.ndim == 4 else v  # a stacked window: its latest frame
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self._live:
@@ -75,11 +113,34 @@ class FrameRecorder(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        partial = tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all())
-        if not partial:
+        if not _partial(tensordict):
             rows = 1 if tensordict_reset.batch_dims == 0 else tensordict_reset.shape[0]
-            self.frames, self._live = [[] for _ in range(rows)], [True] * rows
+            self._steps, self._live = [[] for _ in range(rows)], [True] * rows
             self._record(tensordict_reset)
+        return tensordict_reset
+
+
+def _partial(tensordict: TensorDictBase | None) -> bool:
+    """Whether a reset's input asks for a partial reset (some rows of a batched env)."""
+    return tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all())
+
+
+class HeldPanels(Transform):
+    """The tap of a :class:`FrameRecorder`'s held panels: put it after the transform writing
+    them (after the chunk executor); at each query and full reset it hands the recorder their
+    values. Reads only."""
+
+    def __init__(self, recorder: FrameRecorder):
+        super().__init__(in_keys=list(recorder.held), out_keys=[])
+        self._recorder = [recorder]  # in a list: not a submodule (the recorder sits in the same Compose)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        self._recorder[0]._attach(next_tensordict)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if not _partial(tensordict):
+            self._recorder[0]._attach(tensordict_reset)
         return tensordict_reset
 
 

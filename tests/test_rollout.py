@@ -38,6 +38,37 @@ def env_config(views: str = "av_gtih") -> EnvConfig:
     return EnvConfig("Lift", image_size=32, render_cameras=cams, horizon=400, seed=0)
 
 
+def tiny_regressor():
+    """A deterministic synthesizer (objective regression): its output is a function of its input."""
+    from zeronvs_fixture import tiny_config
+
+    from synih.modules.nvs import NVSConfig, NVSModel, NVSModule
+    from synih.transforms import SynthesizeInHand
+
+    torch.manual_seed(0)
+    cfg = NVSConfig(**{**tiny_config().to_dict(), "latent": "pixel", "image_size": 16, "unet_channels": (32, 64),
+                       "unet_attention": (False, True), "objective": "regression"})
+    return SynthesizeInHand(NVSModule(NVSModel(cfg)))
+
+
+def test_synthesis_runs_once_per_query_on_the_window_and_reuses_repeated_frames():
+    policy, synth = tiny_policy("av_synih"), tiny_regressor()  # obs_horizon 2, 4 env steps per query
+    env = make_eval_env(policy, make_env(EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,), horizon=8)),
+                        lambda: synth)
+    try:
+        rollout = run_trial(env, PolicyActor(policy), seed=3, repeat=0, queries=2)
+    finally:
+        env.close()
+    # reset + 2 queries, 2 frames each; the reset window repeats its one frame: 1 + 2 + 2 synthesized
+    assert (synth.frames, synth.served) == (5, 6)
+    inputs = [keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)]
+    for td in (rollout[0], rollout[1], rollout[1]["next"]):  # the windows the queries (and the last step) read
+        assert td[keys.T_AV_IH].shape == (2, 4, 4) and td[keys.IH_IMAGE].shape == (2, 3, 32, 32)
+        alone = synth.module(td.select(*inputs).clone()).get(keys.IH_IMAGE)  # synthesized on its own
+        assert (td[keys.IH_IMAGE].int() - alone.int()).abs().max() <= 1
+    assert not torch.equal(rollout[1][keys.IH_IMAGE][0], rollout[1][keys.IH_IMAGE][1])  # two env steps, two views
+
+
 def test_evaluate_policy_returns_a_seed_by_repeat_array_of_outcomes():
     out = evaluate_policy(tiny_policy(), env_config(), seeds=[0, 3], repeats=2, max_steps=6)
     assert out.success.shape == (2, 2) and out.success.dtype == np.int64

@@ -98,6 +98,8 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
                                                        for k in panels]))
     real, synthesized = frames[0][:, 32:64], frames[0][:, 64:]
     assert not np.array_equal(real, synthesized)
+    # between queries the synthesized panel is the view the policy last read (synthesis runs per query)
+    assert np.array_equal(frames[3][:, 64:], synthesized) and not np.array_equal(frames[3][:, :32], frames[0][:, :32])
 
 
 def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only(tmp_path, monkeypatch):

@@ -11,8 +11,10 @@ Wiring in an env (the evaluation builds it; nothing here knows robosuite)::
     env.rollout(max_steps, actor)               # one policy query per n_action_steps env steps
 
 Transforms listed before MultiAction run at every inner env step, so CatFrames holds the last
-``obs_horizon`` frames when the next chunk is queried. The actor reads IH_IMAGE whoever wrote it
-(renderer or synthesis transform), so one trained policy serves av_gtih and av_synih unchanged.
+``obs_horizon`` frames when the next chunk is queried; transforms listed after it run once per
+query (the evaluation puts the synthesis transform there, on the stacked window). The actor reads
+IH_IMAGE whoever wrote it (renderer or synthesis transform), so one trained policy serves av_gtih
+and av_synih unchanged.
 """
 
 from __future__ import annotations
@@ -62,19 +64,24 @@ class PolicyActor(TensorDictModuleBase):
         return tensordict
 
 
-def obs_history_transforms(config: PolicyConfig) -> Compose:
+def obs_history_transforms(config: PolicyConfig, image_keys=None, extra: dict | None = None) -> Compose:
     """Per-step observations -> the last ``obs_horizon`` frames stacked on a new time dim.
 
     Images [3, H, W] -> [obs_horizon, 3, H, W], proprio [d] -> [obs_horizon, d]; at reset the
     first frame is repeated (CatFrames' "same" padding, like diffusion_policy's window padding).
+    ``image_keys``: the images to stack (default: the policy's). ``extra``: {key: event ndim} of
+    other observations stacked the same way, e.g. T_AV->IH (2) and the fovy (1) that the
+    synthesizer reads when it runs once per query on the whole window.
     """
-    images, proprio = list(config.image_keys), list(keys.PROPRIO_KEYS)
-    n = config.obs_horizon
+    images = list(config.image_keys if image_keys is None else image_keys)
+    proprio, n = list(keys.PROPRIO_KEYS), config.obs_horizon
+    groups = {3: images, 1: proprio}
+    for key, event_ndim in (extra or {}).items():
+        groups.setdefault(int(event_ndim), []).append(key)
+    groups = {ndim: ks for ndim, ks in groups.items() if ks}
     return Compose(
-        UnsqueezeTransform(dim=-4, in_keys=images),
-        UnsqueezeTransform(dim=-2, in_keys=proprio),
-        CatFrames(N=n, dim=-4, in_keys=images),
-        CatFrames(N=n, dim=-2, in_keys=proprio),
+        *(UnsqueezeTransform(dim=-ndim - 1, in_keys=ks) for ndim, ks in groups.items()),
+        *(CatFrames(N=n, dim=-ndim - 1, in_keys=ks) for ndim, ks in groups.items()),
     )
 
 

@@ -8,10 +8,9 @@ SynthesizeInHand transform for av_synih, observation history, MultiAction chunk 
 ``--queries`` policy queries after one warm-up query, with the NVS model loaded once and kept
 resident. Wall time is split into synthesis (the transform's own clock), policy (the actor) and
 env (simulation, rendering, the other transforms). Reported: policy queries/s and control Hz
-(env steps/s; one query every n_action_steps steps). The transform synthesizes at every env step
-(as the eval env does today, so the observation history always holds synthesized frames);
-"Hz if synth per query" is the rate if only the obs_horizon frames a query reads were
-synthesized, computed from the same measured parts. JSON (atomic) to ``--out``.
+(env steps/s; one query every n_action_steps steps). As in evaluation, the transform synthesizes
+once per query, only the obs_horizon frames of the window the query reads (frames already
+synthesized reused). JSON (atomic) to ``--out``.
 """
 
 from __future__ import annotations
@@ -47,8 +46,8 @@ class TimedActor(TensorDictModuleBase):
 def clock_sampling(model, clock: dict) -> None:
     """Accumulate the wall time and frames of ``model.sample`` into ``clock`` ("seconds", "frames").
 
-    An instance-level wrapper closing over ``clock``: it also counts the calls made through copies
-    of the transform (TorchRL runs the transforms before MultiAction through its ``parent`` env)."""
+    An instance-level wrapper closing over ``clock``: it counts every call, whichever transform
+    instance makes it."""
     inner = type(model).sample.__get__(model)
 
     def sample(av_image, *args, **kwargs):
@@ -85,12 +84,9 @@ def run_variant(policy, env_cfg, queries: int, factory=None, clock: dict | None 
     steps = n * policy.config.n_action_steps
     synth_s, frames = clock["seconds"], clock["frames"]
     env_s = total - synth_s - actor.seconds
-    per_query_synth = (synth_s / max(frames, 1)) * policy.config.obs_horizon
-    per_query = (env_s + actor.seconds) / n + per_query_synth
     return {"queries": n, "env_steps": steps, "seconds": total, "env_s": env_s, "policy_s": actor.seconds,
             "synth_s": synth_s, "synth_frames": frames, "queries_per_s": n / total, "control_hz": steps / total,
-            "ms_per_synth_frame": 1000.0 * synth_s / max(frames, 1) if frames else 0.0,
-            "hz_if_synth_per_query": policy.config.n_action_steps / per_query}
+            "ms_per_synth_frame": 1000.0 * synth_s / max(frames, 1) if frames else 0.0}
 
 
 def main(argv=None) -> dict:
@@ -157,13 +153,13 @@ def main(argv=None) -> dict:
     print(f"\nClosed-loop rate, {args.task}, {size} px, {args.device}, {result['threads']} threads, autocast {args.amp}, "
           f"n_action_steps {result['n_action_steps']}, obs_horizon {result['obs_horizon']}, {args.queries} queries, "
           f"load average {result['load_average'][0]:.2f}\n")
-    print("| views | sampler | queries/s | control Hz | env ms/step | policy ms/query | synth ms/frame | "
-          "Hz if synth per query |")
+    print("| views | sampler | queries/s | control Hz | env ms/step | policy ms/query | synth frames/query | "
+          "synth ms/frame |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['views']} | {r['setting']} | {r['queries_per_s']:.2f} | {r['control_hz']:.1f} | "
               f"{1000 * r['env_s'] / r['env_steps']:.1f} | {1000 * r['policy_s'] / r['queries']:.1f} | "
-              f"{r['ms_per_synth_frame']:.1f} | {r['hz_if_synth_per_query']:.1f} |")
+              f"{r['synth_frames'] / r['queries']:.1f} | {r['ms_per_synth_frame']:.1f} |")
     out = write_json(args.out, result)
     print(f"\nwrote {out}")
     return result

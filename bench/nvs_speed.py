@@ -206,8 +206,10 @@ def _synthetic_frames(size: int, n: int):
 
 def format_table(result: dict) -> str:
     bs = result["batch_sizes"]
-    head = ("| setting | UNet calls | ms/frame (b1) | " + " | ".join(f"fps b{b}" for b in bs)
-            + f" | peak MiB (b{bs[-1]}) | speed-up (b1) | speed-up (b{bs[-1]}) | PSNR dB | PSNR mask dB | SSIM | ΔPSNR |")
+    ends = list(dict.fromkeys((bs[0], bs[-1])))  # speed-up at the smallest and largest batch (once if the same)
+    head = (f"| setting | UNet calls | ms/frame (b{bs[0]}) | " + " | ".join(f"fps b{b}" for b in bs)
+            + f" | peak MiB (b{bs[-1]}) | " + " | ".join(f"speed-up (b{b})" for b in ends)
+            + " | PSNR dB | PSNR mask dB | SSIM | ΔPSNR |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in result["rows"]:
         t = r["timing"]
@@ -216,8 +218,8 @@ def format_table(result: dict) -> str:
         dq = f"{r['psnr_delta']:+.2f}" if r.get("psnr_delta") is not None else "-"
         b1, bl = t[str(bs[0])], t[str(bs[-1])]
         lines.append(f"| {r['name']} | {r['unet_calls']} | {b1['ms_per_frame']:.1f} | "
-                     + " | ".join(f"{t[str(b)]['fps']:.1f}" for b in bs)
-                     + f" | {bl['peak_mb']:.0f} | {r['speedup'][str(bs[0])]:.1f}x | {r['speedup'][str(bs[-1])]:.1f}x | "
+                     + " | ".join(f"{t[str(b)]['fps']:.3g}" for b in bs)
+                     + f" | {bl['peak_mb']:.0f} | " + " | ".join(f"{r['speedup'][str(b)]:.1f}x" for b in ends) + " | "
                      f"{fmt('psnr', '.2f')} | {fmt('psnr_mask', '.2f')} | {fmt('ssim', '.3f')} | {dq} |")
     return "\n".join(lines)
 

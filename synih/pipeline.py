@@ -13,6 +13,7 @@ dual-view policy and a sweep trains each model once.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
 import time
@@ -292,11 +293,14 @@ def stage_eval(cfg: DictConfig) -> Path:
         nvs_dir = synthesizer_dir(cfg)
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
-        av_only = evaluate_policy(stage_policy(cfg, "av"), env_cfg, **kw)
+        av_only = evaluate_cached(stage_policy(cfg, "av"), env_cfg, kw)
     transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
-    direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
-                             video_dir=run_dir() / "videos", **kw)
+    if transform is None and int(cfg.eval.videos) == 0:
+        direct = evaluate_cached(policy_dir, env_cfg, kw)
+    else:
+        direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
+                                 video_dir=run_dir() / "videos", **kw)
     errored = f", {len(direct.errors)} trials errored (crashed workers)" if direct.errors else ""
     print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if transform is not None:
@@ -317,6 +321,29 @@ def stage_eval(cfg: DictConfig) -> Path:
     videos = f", {len(direct.videos)} videos in {run_dir() / 'videos'}" if direct.videos else ""
     print(f"[eval] results -> {path}, chart -> {chart}{videos}")
     return path
+
+
+def evaluate_cached(policy_dir: Path, env_cfg, kw: dict):
+    """``evaluate_policy(policy_dir, env_cfg, **kw)`` without synthesis or videos, kept next to
+    the cached policy (``<policy entry>/evals/<hash>.json``) and reused: a trial is fixed by the
+    policy, env config, seed, repeat and step limit (not by ``workers``/``retries``), so e.g. the
+    two-stage protocol's AV-only evaluation is run once for every av_synih job on the same seeds.
+    Evaluations with errored trials are not kept."""
+    import numpy as np
+
+    from synih.artifacts import config_hash, write_json_atomic
+    from synih.rollout import Evaluation, evaluate_policy
+
+    spec = {"policy": str(Path(policy_dir).parent.name), "env": dataclasses.asdict(env_cfg),
+            "seeds": [int(s) for s in kw["seeds"]], "repeats": int(kw["repeats"]), "max_steps": int(kw["max_steps"])}
+    path = Path(policy_dir).parent / "evals" / f"{config_hash(spec)}.json"
+    if path.is_file():
+        print(f"[eval] reusing {path}")
+        return Evaluation(np.ma.masked_array(json.loads(path.read_text())["success"], dtype=np.int64), [], [])
+    out = evaluate_policy(policy_dir, env_cfg, **kw)
+    if not out.errors:
+        write_json_atomic(path, {**spec, "success": out.success.filled(-1).tolist()})
+    return out
 
 
 def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:

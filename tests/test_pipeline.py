@@ -40,11 +40,16 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     assert "trained" not in second, second
     assert second.count("reusing") >= 4
 
+    assert "[eval] reusing" in second  # the two-stage protocol's AV-only evaluation ran once
+
     third = _train(data, "views=av", f"hydra.run.dir={tmp_path / 'run3'}")
     assert "trained" not in third  # the AV-only policy was built for the two-stage protocol
+    assert "[eval] reusing" in third  # and evaluated on these seeds (no videos on smoke)
     av = json.loads((tmp_path / "run3" / "results.json").read_text())
     assert av["views"] == "av" and av["seeds"] == res["seeds"]
-    assert av["success"] == two["av_only"]["success"]  # same seeds, same noise: same trials
+    assert av["success"] == two["av_only"]["success"]
+    evals = list((tmp_path / "data").glob("artifacts/policy/*/evals/*.json"))
+    assert len(evals) == 1 and json.loads(evals[0].read_text())["success"] == av["success"]
 
 
 @pytest.mark.slow

@@ -252,3 +252,22 @@ def test_a_worker_that_keeps_dying_turns_its_trials_into_errors_not_failures(tmp
     res = build_results("lift", "av_gtih", "fmp", [0, 1, 2, 3], out.success, errors=out.errors)
     assert res["success"] == [[0], [1], [None], [None]] and res["success_rate_mean"] == 0.5  # over seeds 0, 1
     assert [(e["seed"], e["repeat"]) for e in res["errors"]] == [(2, 0), (3, 0)]
+
+
+@pytest.mark.slow
+def test_synthesis_on_query_with_workers_survives_a_success_inside_a_chunk(tmp_path):
+    """av_synih on a ParallelEnv where one row succeeds mid-chunk (odd seeds at their 3rd step):
+    the finished row's zero observations pass the per-query synthesis, outcomes match workers=1."""
+    policy, cfg, seeds = tiny_policy("av_synih"), EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,)), [0, 1]
+    made = []
+
+    def factory():
+        made.append(tiny_regressor())
+        return made[-1]
+
+    out = evaluate_policy(policy, cfg, seeds, max_steps=8, workers=2, env_fn=scripted_lift, in_hand_transform_factory=factory,
+                          videos=1, video_dir=tmp_path / "v")
+    assert out.errors == [] and out.success.tolist() == [[0], [1]]
+    serial = evaluate_policy(policy, cfg, seeds, max_steps=8, env_fn=scripted_lift, in_hand_transform_factory=factory)
+    assert serial.success.tolist() == out.success.tolist()
+    assert sum(t.frames for t in made) > 0 and all(t.frames <= t.served for t in made)

@@ -32,7 +32,7 @@ EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied 
 TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
             unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
             clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=1)
-JOBS = {"calibration": 9, "nvs_objective": 2, "nvs_inputs": 3, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 3}
+JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 3}
 
 
 def angle_deg(E: torch.Tensor) -> torch.Tensor:

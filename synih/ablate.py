@@ -294,6 +294,9 @@ def result_rows(jobs: list[Job], root: Path) -> list[dict]:
             "success_mean": r["success_rate_mean"], "success_std": r["success_rate_std"],
             "two_stage_mean": two.get("success_rate_mean"), "two_stage_std": two.get("success_rate_std"),
             "psnr": nvs.get("psnr"), "ssim": nvs.get("ssim"), "ms_per_frame": nvs.get("ms_per_frame"),
+            "psnr_mask": nvs.get("psnr_mask"),
+            "mean_ih_psnr": (nvs.get("baselines") or {}).get("mean_train_ih", {}).get("psnr"),
+            "mean_ih_psnr_mask": (nvs.get("baselines") or {}).get("mean_train_ih", {}).get("psnr_mask"),
             "rot_deg": noise.get("rot_deg"), "trans_mm": noise.get("trans_mm"),
             "seeds": len(r["seeds"]), "repeats": r.get("repeats"),
             "overrides": [o for o in overrides if o != "threads=1" and not o.startswith("views=")],
@@ -337,7 +340,7 @@ def format_table(ablation: Ablation, rows: list[dict]) -> str:
 
 
 CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_stage_mean", "two_stage_std", "psnr", "ssim",
-              "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
+              "psnr_mask", "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
@@ -436,8 +439,32 @@ def report(ablation: Ablation, jobs: list[Job], root: Path) -> list[Path]:
         line_plot(ablation, rows, root / "results.png")
     else:
         grouped_bars(*bar_values(rows), root / "results.png", title=ablation.title)
+    written = [root / "results.md", root / "results.csv", root / "results.png"]
+    if nvs_plot(ablation, rows, root / "nvs_metrics.png"):
+        written.append(root / "nvs_metrics.png")
     print(table)
-    return [root / "results.md", root / "results.csv", root / "results.png"]
+    return written
+
+
+def nvs_plot(ablation: Ablation, rows: list[dict], path: Path) -> bool:
+    """Where the variants' synthesizers differ: held-out PSNR per variant (whole frame, pixels
+    that vary) next to the mean-training-image baseline. Returns whether it wrote ``path``."""
+    from synih.report import grouped_bars
+
+    by_variant = {r["variant"]: r for r in rows if r["psnr"] is not None}
+    if len({round(r["psnr"], 4) for r in by_variant.values()}) < 2:
+        return False
+    groups, values = ["whole frame", "varying pixels"], {}
+    for variant, r in by_variant.items():
+        values[(groups[0], variant)], values[(groups[1], variant)] = (r["psnr"], 0.0), (r["psnr_mask"] or 0.0, 0.0)
+    base = next(iter(by_variant.values()))
+    series = list(by_variant)
+    if base["mean_ih_psnr"] is not None:
+        series.append("mean training IH (baseline)")
+        values[(groups[0], series[-1])] = (base["mean_ih_psnr"], 0.0)
+        values[(groups[1], series[-1])] = (base["mean_ih_psnr_mask"] or 0.0, 0.0)
+    grouped_bars(groups, series, values, path, ylabel="held-out PSNR (dB)", title=ablation.title, ylim=None)
+    return True
 
 
 # ------------------------------------------------------------------------------------ entry

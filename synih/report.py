@@ -105,9 +105,11 @@ def bar_chart(results: list[dict], path: Path) -> None:
 
 
 def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, str], tuple[float, float]],
-                 path: Path, ylabel: str = "success rate", title: str | None = None) -> None:
+                 path: Path, ylabel: str = "success rate", title: str | None = None,
+                 ylim: tuple[float, float] | None = (0, 1.05)) -> None:
     """Grouped bar chart: one group per ``groups`` entry, one bar per ``series`` entry, height and
-    ±1 std error bar from ``values[(group, series)] = (mean, std)`` (missing pairs: no bar)."""
+    ±1 std error bar from ``values[(group, series)] = (mean, std)`` (missing pairs: no bar);
+    ``ylim`` None: matplotlib's automatic range."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -122,7 +124,8 @@ def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, s
         stds = [values.get((g, label), (np.nan, 0.0))[1] for g in groups]
         ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=label)
     ax.set_xticks(x, groups)
-    ax.set_ylim(0, 1.05)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
     ax.set_ylabel(ylabel)
     if title:
         ax.set_title(title, fontsize=10)

@@ -271,6 +271,7 @@ def test_view_sweep_report_has_grouped_bars_per_view_config(tmp_path):
     assert groups == ["AV", "AV+Syn-IH", "AV+Syn-IH (two-stage)"] and series == ["crop0.8", "crop1.0"]
     assert values[("AV", "crop1.0")] == (1.0, 0.0) and ("AV+Syn-IH", "crop0.8") not in values
     assert_png(tmp_path / "results.png")
+    assert not (tmp_path / "nvs_metrics.png").exists()  # one synthesizer: nothing to compare
     with pytest.raises(FileNotFoundError, match="no results.json"):
         report(ablation, ablation.jobs(), tmp_path / "empty")
 
@@ -279,14 +280,16 @@ def test_the_table_names_the_overrides_a_job_ran_with_beyond_its_variants(tmp_pa
     ablation = load_ablation("nvs_inputs")
     ran = {"full-av_synih": ["eval.num_seeds=10"],
            "pose_only-av_synih": ["++nvs.model.condition=pose_only", "eval.num_seeds=10", "nvs.train.num_steps=2000"]}
-    for job, overrides in ran.items():
-        write_job(tmp_path, job, "av_synih", [[1, 0]], av_only=[[0, 0]], nvs={"psnr": 19.0, "ssim": 0.7, "ms_per_frame": 3.0})
+    for (job, overrides), psnr in zip(ran.items(), (19.0, 17.0)):
+        write_job(tmp_path, job, "av_synih", [[1, 0]], av_only=[[0, 0]], nvs={"psnr": psnr, "ssim": 0.7, "ms_per_frame": 3.0,
+                  "psnr_mask": psnr - 3, "baselines": {"mean_train_ih": {"psnr": 17.5, "psnr_mask": 14.0}}})
         (tmp_path / job / ".hydra").mkdir()
         (tmp_path / job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["threads=1", *overrides, "views=av_synih"]))
     report(ablation, ablation.jobs(), tmp_path)
     table = (tmp_path / "results.md").read_text()
     assert "| full | AV+Syn-IH | 0.50 ± 0.50 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 | – |" in table
-    assert "| pose_only | AV+Syn-IH | 0.50 ± 0.50 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 | `nvs.train.num_steps=2000` |" in table
+    assert "| pose_only | AV+Syn-IH | 0.50 ± 0.50 | 0.50 ± 0.50 | 17.00 dB / 0.700 | 3.0 | `nvs.train.num_steps=2000` |" in table
+    assert_png(tmp_path / "nvs_metrics.png")  # the synthesizers differ: their PSNR next to the mean-image baseline
     assert "every job ran with `eval.num_seeds=10`" in table
     rows = list(csv.DictReader(open(tmp_path / "results.csv")))
     assert rows[1]["overrides"] == "++nvs.model.condition=pose_only eval.num_seeds=10 nvs.train.num_steps=2000"

@@ -2,7 +2,8 @@
 
 The env is ``TransformedEnv(base, Compose(per-step in-hand source?, frame recorder?,
 obs_history_transforms, chunk_executor, synthesis?))`` (synthesis runs once per policy query)
-with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after the other) or one ``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
+with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after the other) or one
+``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
 A trial is defined the same way on both paths, so its result does not depend on ``workers``:
 
 - every env is built from the same ``env_config`` (its ``seed`` fixes the model, e.g. object

@@ -50,7 +50,7 @@ class SynthesizeInHand(ModuleTransform):
         av, pose, fov = (next_tensordict.get(k) for k in self.module.in_keys)
         lead = av.shape[:-3]
         av, pose, fov = av.reshape(-1, *av.shape[-3:]), pose.reshape(-1, 4, 4), fov.reshape(lead.numel(), -1)
-        signatures = [b"".join(t[i].cpu().numpy().tobytes() for t in (av, pose, fov)) for i in range(len(av))]
+        signatures = self.signatures(av, pose, fov)
         known, todo = dict(self._previous), []
         for i, sig in enumerate(signatures):
             if sig not in known:
@@ -70,6 +70,12 @@ class SynthesizeInHand(ModuleTransform):
         self.frames += len(todo)
         self.served += len(signatures)
         return next_tensordict
+
+    @staticmethod
+    def signatures(*inputs: torch.Tensor) -> list[bytes]:
+        """One key per frame (row of the [N, ...] inputs): its inputs' bytes, equal only for equal inputs."""
+        cpu = [t.detach().cpu().contiguous() for t in inputs]
+        return [b"".join(t[i].numpy().tobytes() for t in cpu) for i in range(len(cpu[0]))]
 
     def _add_spec(self, observation_spec: Composite) -> Composite:
         av_key, pose_key, fov_key = self.module.in_keys

@@ -323,18 +323,21 @@ def stage_eval(cfg: DictConfig) -> Path:
     return path
 
 
+EVAL_CACHE_VERSION = 1  # bump when a change to the rollout changes what a trial does: old entries stop matching
+
+
 def evaluate_cached(policy_dir: Path, env_cfg, kw: dict):
     """``evaluate_policy(policy_dir, env_cfg, **kw)`` without synthesis or videos, kept next to
     the cached policy (``<policy entry>/evals/<hash>.json``) and reused: a trial is fixed by the
     policy, env config, seed, repeat and step limit (not by ``workers``/``retries``), so e.g. the
     two-stage protocol's AV-only evaluation is run once for every av_synih job on the same seeds.
-    Evaluations with errored trials are not kept."""
+    Evaluations with errored trials are not kept; delete ``evals/`` to rerun."""
     import numpy as np
 
     from synih.artifacts import config_hash, write_json_atomic
     from synih.rollout import Evaluation, evaluate_policy
 
-    spec = {"policy": str(Path(policy_dir).parent.name), "env": dataclasses.asdict(env_cfg),
+    spec = {"version": EVAL_CACHE_VERSION, "policy": str(Path(policy_dir).parent.name), "env": dataclasses.asdict(env_cfg),
             "seeds": [int(s) for s in kw["seeds"]], "repeats": int(kw["repeats"]), "max_steps": int(kw["max_steps"])}
     path = Path(policy_dir).parent / "evals" / f"{config_hash(spec)}.json"
     if path.is_file():

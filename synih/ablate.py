@@ -22,10 +22,10 @@ what they have in common. A job whose ``results.json`` exists and whose recorded
 config equals a finished job of another sweep under ``OUT`` (e.g. the default arm they share)
 copies its ``results.json`` (``reused_from`` says whose); ``--force`` reruns. The table lists
 every variant done so far (runs of ``--only`` subsets add up) and the overrides a job ran with
-beyond its variant's. Finally ``OUT/NAME/results.md``, ``results.csv``, ``results.png`` (grouped bars of success
-per view config, or for ``plot: line`` success vs rotation and vs translation error; NVS PSNR /
-SSIM are the held-out offline metrics, on exact poses) and ``nvs_grid.png`` if the sweep has a
-``grid``.
+beyond its variant's. Finally ``OUT/NAME/results.md``, ``results.csv``, ``results.png`` (grouped
+bars of success per view config, or for ``plot: line`` success vs rotation and vs translation
+error; NVS PSNR / SSIM are the held-out offline metrics, on exact poses), ``nvs_metrics.png``
+where the variants' synthesizers differ, and ``nvs_grid.png`` if the sweep has a ``grid``.
 """
 
 from __future__ import annotations

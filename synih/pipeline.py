@@ -337,7 +337,7 @@ def evaluate_cached(policy_dir: Path, env_cfg, kw: dict):
     from synih.artifacts import config_hash, write_json_atomic
     from synih.rollout import Evaluation, evaluate_policy
 
-    spec = {"version": EVAL_CACHE_VERSION, "policy": str(Path(policy_dir).parent.name), "env": dataclasses.asdict(env_cfg),
+    spec = {"version": EVAL_CACHE_VERSION, "policy": Path(policy_dir).parent.name, "env": dataclasses.asdict(env_cfg),
             "seeds": [int(s) for s in kw["seeds"]], "repeats": int(kw["repeats"]), "max_steps": int(kw["max_steps"])}
     path = Path(policy_dir).parent / "evals" / f"{config_hash(spec)}.json"
     if path.is_file():

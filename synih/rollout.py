@@ -161,11 +161,10 @@ def make_eval_env(
     per_step, on_query = split_in_hand_source(in_hand_transform_factory() if in_hand_transform_factory else None)
     written = {k for t in on_query for k in t.module.out_keys}
     read = [k for t in on_query for k in t.module.in_keys]
-    images = [k for k in policy.config.image_keys if k not in written]
-    images += [k for k in read if k == keys.AV_IMAGE and k not in images]
-    spec = base.observation_spec
+    images = [k for k in policy.config.image_keys if k not in written]  # the synthesized one is stacked already
+    spec = base.observation_spec  # the synthesizer's other inputs are stacked too, each with its own event ndim
     extra = {k: len(spec[k].shape) - base.batch_dims for k in dict.fromkeys(read) if k not in images and k in spec.keys(True, True)}
-    parts = [StepInputWithout([*PolicyActor(policy).in_keys, *images, *extra]), *per_step]
+    parts = [StepInputWithout([*PolicyActor(policy).in_keys, *extra]), *per_step]
     if recorder is not None:
         recorder.hold(written)
     parts += [recorder] if recorder is not None else []

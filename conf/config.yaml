@@ -19,6 +19,11 @@ task:                 # defaults shared by every task; a task file overrides onl
   robot: Panda
   horizon: 400        # evaluation / collection episode limit
   pred_horizon: 64    # action chunk length predicted by the policy (RoboMimic tasks)
+  cpu:                # profile=cpu's sizes; a task file overrides only the ones it was measured to need
+    num_demos: 50     # successful expert demonstrations collected
+    policy_steps: 2000  # optimizer steps of each policy
+    nvs_steps: 2000   # optimizer steps of the synthesizer (fixed: the same config gives the same model)
+    max_steps: 200    # evaluation episode limit (about 1.5x the expert's longest episode)
 
 data:
   root: data          # demonstrations live in ${data.root}/<task>/demos.hdf5
@@ -64,6 +69,10 @@ eval:
     rot_deg: 0.0      #   this rotation angle about a random axis (degrees)
     trans_mm: 0.0     #   and this translation norm in a random direction (mm); 0, 0 = the exact pose
     seed: 0
+
+results:
+  dir: null           # also write each results.json as <dir>/<profile>[-<arm>]/<task>/<views>.json (e.g. results)
+  arm: null           # a variant beyond the paper's setup, kept apart: <dir>/<profile>-<arm>/...
 
 profile_name: ${hydra:runtime.choices.profile}
 

@@ -275,7 +275,7 @@ def stage_eval(cfg: DictConfig) -> Path:
     """Evaluate ``views`` on the protocol's seeds; writes ``results.json`` in the run directory."""
     from synih.envs import EnvConfig
     from synih.evaluate import build_results, eval_seeds, write_results
-    from synih.report import bar_chart, format_results, log_results
+    from synih.report import bar_chart, format_results, log_results, publish
     from synih.rollout import evaluate_policy
 
     views = cfg.views.name
@@ -308,8 +308,11 @@ def stage_eval(cfg: DictConfig) -> Path:
     results = build_results(cfg.task.name, views, cfg.backbone.name, seeds, direct.success,
                             av_only=av_only.success if av_only else None, nvs=nvs_metrics, errors=direct.errors,
                             av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
-                            profile=cfg.profile_name, **pose_noise_fields(cfg))
+                            profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
+                            policy_cameras=list(cfg.views.policy_cameras), **pose_noise_fields(cfg))
     path = write_results(run_dir(), results)
+    if cfg.results.get("dir"):
+        print(f"[eval] results also -> {publish(results, cfg.results.dir, cfg.profile_name, cfg.results.get('arm'))}")
     chart = run_dir() / "results.png"
     bar_chart([results], chart)
     logger = _logger(cfg, run_dir(), f"eval-{cfg.task.name}-{views}-{cfg.backbone.name}")

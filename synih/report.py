@@ -1,6 +1,7 @@
 """Results tables and the paper's grouped bar chart, from the ``results.json`` of runs.
 
     python -m synih.report multirun/2026-12-13/12-00-00     # -> results.md, results.csv, results.png
+    python -m synih.report results/cpu                      # the committed <task>/<views>.json files
 
 Rows are tasks, columns the view configs (AV, AV+GT-IH, AV+Syn-IH; for AV+Syn-IH also the
 paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats; trials that
@@ -19,20 +20,71 @@ COLUMNS = [("av", "direct", "AV"), ("av_gtih", "direct", "AV+GT-IH"), ("av_synih
            ("av_synih", "two_stage", "AV+Syn-IH (two-stage)")]
 
 
+RESULT_KEYS = ("task", "views", "seeds", "success")
+
+
 def load_results(root: str | Path) -> list[dict]:
-    """Every ``results.json`` below ``root`` (a run or a multirun directory)."""
-    paths = sorted(Path(root).rglob("results.json"))
-    if not paths:
-        raise FileNotFoundError(f"{root}: no results.json below this directory")
+    """Every evaluation result below ``root``: the ``results.json`` of a run or multirun directory,
+    or the committed ``<task>/<views>.json`` files of ``results/<profile>/``. Other JSON files
+    (loggers' summaries, caches) are skipped: a result is an object with ``task``, ``views``,
+    ``seeds`` and ``success``."""
+    paths = sorted(p for p in Path(root).rglob("*.json") if not any(part.startswith(".") for part in p.parts))
     out = []
     for p in paths:
         try:
             r = json.loads(p.read_text())
         except json.JSONDecodeError as e:
-            raise ValueError(f"{p}: not valid JSON ({e})") from None
+            if p.name == "results.json" or p.parent.parent == Path(root):
+                raise ValueError(f"{p}: not valid JSON ({e})") from None
+            continue
+        if not isinstance(r, dict) or not all(k in r for k in RESULT_KEYS):
+            continue
         r["_path"] = str(p)
         out.append(r)
+    if not out:
+        raise FileNotFoundError(f"{root}: no results.json (or <task>/<views>.json result) below this directory")
     return out
+
+
+def publish(results: dict, root: str | Path, profile: str, arm: str | None = None) -> Path:
+    """Copy one evaluation's results into the committed layout,
+    ``root/<profile>[-<arm>]/<task>/<views>.json`` (atomically, replacing an earlier copy)."""
+    from synih.artifacts import write_json_atomic
+
+    folder = f"{profile}-{arm}" if arm else profile
+    path = Path(root) / folder / results["task"] / f"{results['views']}.json"
+    write_json_atomic(path, {k: v for k, v in results.items() if not k.startswith("_")})
+    return path
+
+
+def check_consistency(results: list[dict]) -> list[str]:
+    """What makes a set of results not one experiment, one line each (empty: consistent). Per
+    task: every view config on the same seeds and repeats, and for a synthesized view the
+    two-stage trials equal to "AV-only or direct" trial by trial and its AV-only trials equal to
+    the AV run's (when that run is in the set)."""
+    problems = []
+    by_task: dict[str, dict[str, dict]] = {}
+    for r in results:
+        by_task.setdefault(r["task"], {})[r["views"]] = r
+    for task, runs in sorted(by_task.items()):
+        shapes = {v: (tuple(r["seeds"]), len(r["success"][0]) if r["success"] else 0) for v, r in runs.items()}
+        if len(set(shapes.values())) > 1:
+            problems.append(f"{task}: view configs differ in seeds or repeats: "
+                            + ", ".join(f"{v} {len(s)} seeds x {n}" for v, (s, n) in sorted(shapes.items())))
+            continue
+        for views, r in sorted(runs.items()):
+            two = r.get("protocols", {}).get("two_stage")
+            if two is None:
+                continue
+            av_only = two["av_only"]["success"]
+            expect = [[None if a is None or (a == 0 and d is None) else int(a == 1 or d == 1) for a, d in zip(ra, rd)]
+                      for ra, rd in zip(av_only, r["success"])]
+            if two["success"] != expect:
+                problems.append(f"{task}/{views}: two-stage trials are not 'AV-only or direct' trial by trial")
+            for v in [v for v, o in runs.items() if o.get("in_hand_source") == "none"]:  # the AV-only run
+                if runs[v]["success"] != av_only:
+                    problems.append(f"{task}/{views}: two-stage AV-only trials differ from the {v} run's")
+    return problems
 
 
 def _cells(results: list[dict]) -> dict[tuple[str, str], dict]:
@@ -162,6 +214,8 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="output directory (default: root)")
     args = ap.parse_args(argv)
     results = load_results(args.root)
+    for problem in check_consistency(results):
+        print(f"warning: {problem}")
     out = Path(args.out or args.root)
     out.mkdir(parents=True, exist_ok=True)
     table = format_results(results)

@@ -109,6 +109,46 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
     assert (tmp_path / "results.png").stat().st_size > 1000
 
 
+def _sweep_results(av_only_from_av: bool = True) -> list[dict]:
+    seeds = [0, 1]
+    av, dual = np.array([[1, 0], [0, 0]]), np.array([[1, 1], [0, 1]])
+    av_only = av if av_only_from_av else np.array([[0, 0], [0, 0]])
+    return [build_results("can", "av", "fmp", seeds, av, in_hand_source="none"),
+            build_results("can", "av_gtih", "fmp", seeds, np.array([[1, 1], [1, 0]]), in_hand_source="render"),
+            build_results("can", "av_synih", "fmp", seeds, dual, av_only=av_only, in_hand_source="nvs",
+                          nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0})]
+
+
+def test_published_results_regenerate_the_table_from_the_committed_layout(tmp_path):
+    from synih.report import check_consistency, load_results, main, publish
+
+    paths = [publish(r, tmp_path, "cpu") for r in _sweep_results()]
+    assert [p.relative_to(tmp_path).as_posix() for p in paths] == ["cpu/can/av.json", "cpu/can/av_gtih.json",
+                                                                  "cpu/can/av_synih.json"]
+    assert publish(_sweep_results()[0], tmp_path, "cpu", arm="cotrain") == tmp_path / "cpu-cotrain/can/av.json"
+    (tmp_path / "cpu" / "can" / "notes.json").write_text('{"not": "a result"}')  # other JSON is skipped
+    loaded = load_results(tmp_path / "cpu")
+    assert len(loaded) == 3 and check_consistency(loaded) == []
+    main([str(tmp_path / "cpu"), "--out", str(tmp_path / "report")])
+    table = (tmp_path / "report" / "results.md").read_text()
+    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 21.00 dB / 0.800 | 5.0 |" in table
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        load_results(tmp_path / "report")
+
+
+def test_consistency_names_each_way_a_sweep_is_not_one_experiment():
+    from synih.report import check_consistency
+
+    assert check_consistency(_sweep_results(av_only_from_av=False)) == [
+        "can/av_synih: two-stage AV-only trials differ from the av run's"]
+    runs = _sweep_results()
+    runs[2]["protocols"]["two_stage"]["success"][0][1] = 0  # AV failed, direct succeeded: two-stage must be 1
+    assert check_consistency(runs) == ["can/av_synih: two-stage trials are not 'AV-only or direct' trial by trial"]
+    runs = _sweep_results()
+    runs[1] = build_results("can", "av_gtih", "fmp", [0, 2], np.array([[1, 1], [1, 0]]), in_hand_source="render")
+    assert check_consistency(runs)[0].startswith("can: view configs differ in seeds or repeats")
+
+
 # --- sweeps on a cluster ----------------------------------------------------------------------------
 ROOT = Path(__file__).resolve().parents[1]
 

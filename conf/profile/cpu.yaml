@@ -2,8 +2,10 @@
 # Default: real but small settings for a 2-core CPU (the same code as profile=paper, smaller numbers).
 # Measured on Lift (2-core CPU): the dual-view FMP below reached 19/20 with the real in-hand view
 # and the AV-only one 16/20 after 2000 steps (~9 and ~6 min of training).
+# Sizes that depend on the task (demonstrations, training steps, episode limit) come from the task
+# file's `cpu:` block (shared defaults in config.yaml).
 collect:
-  num_demos: 50
+  num_demos: ${task.cpu.num_demos}
 env:
   image_size: 64
 task:
@@ -18,7 +20,7 @@ policy:
   down_dims: [64, 128, 256]
   batch_size: 32
   train:
-    num_steps: 2000
+    num_steps: ${task.cpu.policy_steps}
     lr: 1.0e-3
     warmup_steps: 50
     ema_max_decay: 0.999
@@ -28,9 +30,10 @@ policy:
     log_every: 100
 nvs:
   train:
-    time_budget_s: 480
+    num_steps: ${task.cpu.nvs_steps}   # a step count, not a time budget: a busy machine gets the same model
+    time_budget_s: null
 eval:
   num_seeds: 20
   repeats: 3
-  max_steps: 200
+  max_steps: ${task.cpu.max_steps}
   workers: 2              # one persistent ParallelEnv of 2 workers (~1.9x the env throughput of 1)

@@ -293,14 +293,15 @@ def stage_eval(cfg: DictConfig) -> Path:
         nvs_dir = synthesizer_dir(cfg)
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
-        av_only = evaluate_cached(stage_policy(cfg, "av"), env_cfg, kw)
+        av_only = evaluate_cached(stage_policy(cfg, "av"), env_cfg, {**kw, "progress": f"eval {cfg.task.name} AV-only"})
     transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
+    label = f"eval {cfg.task.name} {views}"
     if transform is None and int(cfg.eval.videos) == 0:
-        direct = evaluate_cached(policy_dir, env_cfg, kw)
+        direct = evaluate_cached(policy_dir, env_cfg, {**kw, "progress": label})
     else:
         direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
-                                 video_dir=run_dir() / "videos", **kw)
+                                 video_dir=run_dir() / "videos", progress=label, **kw)
     errored = f", {len(direct.errors)} trials errored (crashed workers)" if direct.errors else ""
     print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if transform is not None:

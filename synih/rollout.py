@@ -36,6 +36,7 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from tqdm.auto import tqdm
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Compose, RenameTransform, Transform
@@ -336,6 +337,7 @@ def evaluate_policy(
     video_dir: str | Path | None = None,
     retries: int = 2,
     env_fn: EnvFn = make_env,
+    progress: str | None = "eval",
 ) -> Evaluation:
     """Run every (seed, repeat) trial; see the module docstring for what a trial is.
 
@@ -345,7 +347,8 @@ def evaluate_policy(
     policy reads it. ``workers`` > 1: trials run in batches on one ``ParallelEnv`` of that size.
     ``videos``: record the first that many trials (in seed, repeat order) into ``video_dir``.
     ``retries``: re-runs of a batch whose worker died. ``env_fn``: builds the base env from an
-    ``EnvConfig`` (picklable for workers > 1).
+    ``EnvConfig`` (picklable for workers > 1). ``progress``: the label of a progress bar of
+    trials done with the running success count and errored trials (None: no bar).
     """
     policy = _as_policy(policy_dir_or_policy)
     seeds = [int(s) for s in seeds]
@@ -357,11 +360,30 @@ def evaluate_policy(
     success = np.ma.masked_all((len(seeds), repeats), dtype=np.int64)
     written: list[Path] = []
 
+    bar = tqdm(total=len(trials), desc=progress, unit="trial", dynamic_ncols=True, disable=progress is None)
+    tally = {"ok": 0, "done": 0, "errors": 0}
+
     def record(trial, ok, frames):
         success[row[trial[0]], trial[1]] = int(ok)
+        tally["ok"], tally["done"] = tally["ok"] + int(ok), tally["done"] + 1
+        show()
         if frames:
             path = Path(video_dir) / f"seed{trial[0]}_repeat{trial[1]}.mp4"
             written.append(write_mp4(path, frames, fps=config.control_freq))
+
+    def show(new_errors=()):
+        tally["errors"] += len(new_errors)
+        bar.update(1 if not new_errors else len(new_errors))
+        postfix = {"success": f"{tally['ok']}/{tally['done']}"}
+        if tally["errors"]:
+            postfix["errored"] = tally["errors"]
+        bar.set_postfix(postfix, refresh=False)
+
+    def run(runner, batch):
+        new = _run_trials(runner, batch, retries, record)
+        if new:
+            show(new)
+        return new
 
     recorded, rest = trials[:videos], trials[videos:]
     errors = []
@@ -374,9 +396,10 @@ def evaluate_policy(
         else:
             base_fn = functools.partial(real_in_hand_env, env_fn, config)
         runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels)
-        errors += _run_trials(runner, recorded, retries, record)
+        errors += run(runner, recorded)
     if rest:
         runner = _Runner(policy, functools.partial(env_fn, config), in_hand_transform_factory, min(workers, len(rest)),
                          queries)
-        errors += _run_trials(runner, rest, retries, record)
+        errors += run(runner, rest)
+    bar.close()
     return Evaluation(success=success, errors=errors, videos=written)

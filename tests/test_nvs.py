@@ -141,6 +141,40 @@ def test_loader_non_ema_and_report():
     torch.testing.assert_close(model.unet.conv_in.weight, sd["model.diffusion_model.input_blocks.0.0.weight"])
 
 
+class _Payload:
+    """Pickles as a call of ``pathlib.Path.touch(marker)``: loading such a file must not run it."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import pathlib
+
+        return pathlib.Path.touch, (pathlib.Path(self.marker),)
+
+
+class _Callback:  # a Lightning-like object: a class of the training code, with state
+    def __init__(self):
+        self.best_model_score, self.dirpath = torch.tensor(0.5), "/somewhere"
+
+
+def test_loader_runs_no_code_from_the_checkpoint(tmp_path):
+    marker = tmp_path / "payload_ran"
+    sd = tiny_zeronvs_state_dict()
+    ckpt = tmp_path / "zeronvs.ckpt"
+    torch.save({"state_dict": sd, "callbacks": {"ModelCheckpoint": _Callback()}, "payload": _Payload(marker),
+                "hyper_parameters": {"lr": 1e-4}}, ckpt)
+    state = read_zeronvs_state_dict(ckpt)
+    assert not marker.exists()  # the pickled call was never made
+    assert set(state) == set(sd)
+    for name in ("model.diffusion_model.input_blocks.0.0.weight", "cc_projection.weight"):
+        torch.testing.assert_close(state[name], sd[name])
+    # A payload inside the state dict itself does not run either; the file is then not the layout.
+    torch.save({"state_dict": {**sd, "evil": _Payload(marker)}}, ckpt)
+    read_zeronvs_state_dict(ckpt)
+    assert not marker.exists()
+
+
 def test_loader_refuses_wrong_files(tmp_path):
     text = tmp_path / "notes.ckpt"
     text.write_text("hello")

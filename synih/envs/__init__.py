@@ -4,9 +4,10 @@ The TorchRL env is imported lazily, so ``synih.envs.experts`` and ``synih.envs.t
 used with plain robosuite without importing torch.
 """
 
-from synih.envs import render
+from synih.envs import quiet, render
 
 render.configure_gl_backend()  # must precede the first robosuite/mujoco import
+quiet.import_robosuite()  # without its announcements of robots and wrappers synih does not use
 
 __all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "SimRobot", "env_factory", "make_env"]
 

@@ -679,8 +679,8 @@ def load_zeronvs(ckpt_path, config: NVSConfig | None = None, *, use_ema: bool = 
                  **module_kwargs) -> NVSModule:
     """The NVS TensorDictModule at paper size filled from the original ZeroNVS Lightning checkpoint.
 
-    ``torch.load(weights_only=False)`` is needed for that pickle (it holds non-tensor objects):
-    only pass a file you trust and named yourself. No network access. EMA UNet weights preferred.
+    The file is read without running any code it holds (non-tensor objects of the Lightning
+    pickle become inert placeholders). No network access. EMA UNet weights preferred.
     Missing / unexpected / mis-shaped tensors raise a one-line ValueError (``strict=False`` only
     logs them). ``module_kwargs`` go to ``NVSModule`` (steps, guidance, seed, ...).
     """

@@ -13,9 +13,12 @@ so this module does not import nvs.py.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
+import pickle
 import re
+import types
 from dataclasses import dataclass, field
 
 import torch
@@ -42,20 +45,69 @@ def ema_name(unet_key: str) -> str:
     return EMA + unet_key[len("model."):].replace(".", "")
 
 
+class _Inert:
+    """Stands in for every object of a checkpoint that is not a tensor or a plain container
+    (Lightning's callbacks, hyper-parameter containers, numpy scalars, ...): built from its pickled
+    arguments and state without importing or calling anything the file names."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __call__(self, *args, **kwargs):  # a placeholder of a function (``getattr(cls, name)(...)``)
+        return _Inert()
+
+    def __setstate__(self, state):
+        pass
+
+    def __setitem__(self, key, value):  # pickled dict subclasses
+        pass
+
+    def append(self, value):  # pickled list subclasses
+        pass
+
+    def extend(self, values):
+        pass
+
+
+# The globals a state dict of tensors needs; every other global becomes an _Inert placeholder.
+_TENSOR_GLOBALS = {
+    ("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_parameter"),
+    ("torch._utils", "_rebuild_parameter_with_state"), ("collections", "OrderedDict"),
+    ("torch", "Size"), ("torch", "device"),
+}
+
+
+class _InertUnpickler(pickle.Unpickler):
+    """An unpickler that runs no code from the file: tensor rebuilds and ``OrderedDict`` resolve to
+    torch's own functions, dtypes to torch's dtypes, anything else to an inert placeholder class."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) in _TENSOR_GLOBALS or (module == "torch" and isinstance(getattr(torch, name, None), torch.dtype)):
+            return super().find_class(module, name)
+        return type(name, (_Inert,), {"__module__": f"inert:{module}"})
+
+
+_inert_pickle = types.SimpleNamespace(__name__="synih_inert_pickle", Unpickler=_InertUnpickler, load=pickle.load)
+
+
 def read_zeronvs_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     """``torch.load(path)["state_dict"]`` of a ZeroNVS Lightning checkpoint; refuses other files.
 
-    Uses ``weights_only=False`` because Lightning pickles non-tensor objects: call this only on a
-    file the user named. mmap=True keeps the 8.6 GB file out of RAM until tensors are copied.
+    Runs no code from the file: Lightning pickles non-tensor objects, which torch's
+    ``weights_only=True`` loader refuses, so the file is read with an unpickler that rebuilds
+    tensors and plain containers and turns every other object into an inert placeholder (a
+    pickle that calls a function gets a placeholder, never the function). mmap=True keeps the
+    8.6 GB file out of RAM until tensors are copied.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"ZeroNVS checkpoint {path}: no such file")
+    load = functools.partial(torch.load, path, map_location="cpu", weights_only=False, pickle_module=_inert_pickle)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+        ckpt = load(mmap=True)
     except Exception as e:  # not a torch zip file: retry without mmap (legacy format) for a clear error
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+            ckpt = load()
         except Exception:
             raise ValueError(f"ZeroNVS checkpoint {path}: not a PyTorch checkpoint ({type(e).__name__}: {e})") from None
     state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None

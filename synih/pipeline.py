@@ -297,8 +297,9 @@ def stage_eval(cfg: DictConfig) -> Path:
     transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
     label = f"eval {cfg.task.name} {views}"
-    if transform is None and int(cfg.eval.videos) == 0:
-        direct = evaluate_cached(policy_dir, env_cfg, {**kw, "progress": label})
+    if transform is None:  # no synthesis: the trials are the policy's own, kept for the next job on these seeds
+        direct = evaluate_cached(policy_dir, env_cfg, {**kw, "progress": label}, videos=int(cfg.eval.videos),
+                                 video_dir=run_dir() / "videos")
     else:
         direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
                                  video_dir=run_dir() / "videos", progress=label, **kw)
@@ -330,12 +331,13 @@ def stage_eval(cfg: DictConfig) -> Path:
 EVAL_CACHE_VERSION = 1  # bump when a change to the rollout changes what a trial does: old entries stop matching
 
 
-def evaluate_cached(policy_dir: Path, env_cfg, kw: dict):
-    """``evaluate_policy(policy_dir, env_cfg, **kw)`` without synthesis or videos, kept next to
-    the cached policy (``<policy entry>/evals/<hash>.json``) and reused: a trial is fixed by the
-    policy, env config, seed, repeat and step limit (not by ``workers``/``retries``), so e.g. the
-    two-stage protocol's AV-only evaluation is run once for every av_synih job on the same seeds.
-    Evaluations with errored trials are not kept; delete ``evals/`` to rerun."""
+def evaluate_cached(policy_dir: Path, env_cfg, kw: dict, videos: int = 0, video_dir: Path | None = None):
+    """``evaluate_policy(policy_dir, env_cfg, **kw)`` without synthesis, kept next to the cached
+    policy (``<policy entry>/evals/<hash>.json``) and reused: a trial is fixed by the policy, env
+    config, seed, repeat and step limit (not by ``workers``/``retries``, nor by whether it was
+    recorded), so e.g. the two-stage protocol's AV-only evaluation reuses the AV job's trials.
+    ``videos`` are recorded when the evaluation runs (a reused one has none). Evaluations with
+    errored trials are not kept; delete ``evals/`` to rerun."""
     import numpy as np
 
     from synih.artifacts import config_hash, write_json_atomic
@@ -347,7 +349,7 @@ def evaluate_cached(policy_dir: Path, env_cfg, kw: dict):
     if path.is_file():
         print(f"[eval] reusing {path}")
         return Evaluation(np.ma.masked_array(json.loads(path.read_text())["success"], dtype=np.int64), [], [])
-    out = evaluate_policy(policy_dir, env_cfg, **kw)
+    out = evaluate_policy(policy_dir, env_cfg, videos=videos, video_dir=video_dir, **kw)
     if not out.errors:
         write_json_atomic(path, {**spec, "success": out.success.filled(-1).tolist()})
     return out

@@ -14,9 +14,10 @@ from omegaconf import DictConfig
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from synih.errors import run_cli  # a mistake the user can fix: one line, exit 2; a bug keeps its trace
     from synih.pipeline import run  # heavy imports only once Hydra has validated the config
 
-    run(cfg)
+    run_cli(run, cfg)
 
 
 if __name__ == "__main__":

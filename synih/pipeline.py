@@ -34,8 +34,17 @@ def demos_path(cfg: DictConfig) -> Path:
 
 
 def resolve_device(name: str) -> str:
+    """``auto`` -> cuda when available, else cpu; a named device must exist on this machine."""
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"config device={name!r}: expected auto, cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and (not torch.cuda.is_available() or (device.index or 0) >= torch.cuda.device_count()):
+        raise ValueError(f"config device={name!r}: no such CUDA device on this machine (use device=auto or device=cpu)")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"config device={name!r}: expected auto, cpu, cuda or cuda:N")
     return name
 
 
@@ -171,11 +180,21 @@ def synthesis_kwargs(sampler: dict) -> dict:
             "compile": sampler.get("compile", False)}
 
 
+def nvs_configs(cfg: DictConfig):
+    """(NVSConfig, NVSTrainerConfig) from ``nvs`` (each validated)."""
+    from synih.modules.nvs import NVSConfig
+    from synih.training.nvs_trainer import NVSTrainerConfig
+
+    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
+    trainer_cfg = dataclass_from(NVSTrainerConfig, cfg.nvs.train, "nvs.train", device=resolve_device(cfg.device),
+                                 seed=int(cfg.seed))
+    return nvs_cfg, trainer_cfg
+
+
 def stage_nvs(cfg: DictConfig) -> Path:
     """Train (or reuse) the synthesizer of ``nvs=``; returns its model directory."""
     from synih.artifacts import Artifact
-    from synih.modules.nvs import NVSConfig
-    from synih.training.nvs_trainer import NVSTrainerConfig, train_nvs
+    from synih.training.nvs_trainer import train_nvs
 
     if cfg.nvs.get("frozen"):  # issue 10: the base synthesizer as it is (pretrained vs fine-tuned)
         return frozen_nvs(cfg)
@@ -184,9 +203,7 @@ def stage_nvs(cfg: DictConfig) -> Path:
     if art.done:
         print(f"[nvs] reusing {art.dir}")
         return art.dir / "nvs"
-    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
-    trainer_cfg = dataclass_from(NVSTrainerConfig, cfg.nvs.train, "nvs.train", device=resolve_device(cfg.device),
-                                 seed=int(cfg.seed))
+    nvs_cfg, trainer_cfg = nvs_configs(cfg)
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
 
     train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs",
@@ -232,20 +249,11 @@ def policy_spec(cfg: DictConfig, views: str, data_fp: dict) -> dict:
             "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
 
 
-def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
-    """Train (or reuse) the policy for ``views`` (default ``cfg.views.name``); av_gtih and
-    av_synih map to the same dual-view policy. Returns the EMA policy directory."""
-    from synih.artifacts import Artifact
+def policy_configs(cfg: DictConfig):
+    """(PolicyConfig, TrainerConfig) from ``policy``, ``backbone`` and ``task`` (each validated)."""
     from synih.modules.policy import PolicyConfig
-    from synih.training.policy_run import train_policy
     from synih.training.policy_trainer import TrainerConfig
 
-    views = views or cfg.views.name
-    buffer, fp = _buffer(cfg)
-    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, views, fp))
-    if art.done:
-        print(f"[policy] reusing {art.dir} ({views})")
-        return art.dir / "policy"
     model = {k: v for k, v in _plain(cfg.policy).items() if k not in ("train", "batch_size")}
     backbone = {k: v for k, v in _plain(cfg.backbone).items() if k != "name"}
     size = int(cfg.env.image_size)
@@ -253,6 +261,22 @@ def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
     policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
                                 image_size=hw, pred_horizon=int(cfg.task.pred_horizon))
     trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
+    return policy_cfg, trainer_cfg
+
+
+def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
+    """Train (or reuse) the policy for ``views`` (default ``cfg.views.name``); av_gtih and
+    av_synih map to the same dual-view policy. Returns the EMA policy directory."""
+    from synih.artifacts import Artifact
+    from synih.training.policy_run import train_policy
+
+    views = views or cfg.views.name
+    buffer, fp = _buffer(cfg)
+    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, views, fp))
+    if art.done:
+        print(f"[policy] reusing {art.dir} ({views})")
+        return art.dir / "policy"
+    policy_cfg, trainer_cfg = policy_configs(cfg)
 
     train_logged(cfg, art, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
                  lambda d, logger: train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,
@@ -446,11 +470,64 @@ class PoseNoiseFactory:
         return self.synthesis.ms_per_frame()
 
 
-# --------------------------------------------------------------------------------- entry
-def run(cfg: DictConfig) -> None:
-    """Run ``cfg.stage`` (see module docstring)."""
+# --------------------------------------------------------------------------------- config check
+IN_HAND_SOURCES = ("none", "render", "nvs")
+SAMPLER_NAMES = ("ddim", "dpm", "student")
+
+
+def _setting(cfg: DictConfig, key: str, kind=int, low=None, high=None, none_ok: bool = False):
+    """``cfg.<key>`` as ``kind`` within [low, high], or a one-line ValueError naming the key."""
+    from omegaconf import OmegaConf
+
+    value = OmegaConf.select(cfg, key)
+    if value is None and none_ok:
+        return None
+    want = f"{'an integer' if kind is int else 'a number'}" + (f" >= {low}" if low is not None else "") + (
+        f" and <= {high}" if high is not None else "") + (" (or null)" if none_ok else "")
+    try:
+        if isinstance(value, bool) or value is None or (kind is int and float(value) != int(float(value))):
+            raise ValueError
+        number = kind(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"config {key}={value!r}: expected {want}") from None
+    if (low is not None and number < low) or (high is not None and number > high):
+        raise ValueError(f"config {key}={value!r}: expected {want}")
+    return number
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Build and validate every setting the run will use before any work starts, so a mistake
+    surfaces in seconds with one line naming its key, not when its stage starts hours later."""
     if cfg.stage not in STAGES:
         raise ValueError(f"stage={cfg.stage!r}: expected one of {', '.join(STAGES)}")
+    _setting(cfg, "threads", int, 1, none_ok=True)
+    _setting(cfg, "seed", int, 0)
+    resolve_device(str(cfg.device))
+    if not isinstance(cfg.data.get("root"), str) or not cfg.data.root.strip():
+        raise ValueError(f"config data.root={cfg.data.get('root')!r}: expected a directory path")
+    for key, low in (("collect.num_demos", 1), ("collect.workers", 0), ("collect.seed", 0), ("eval.num_seeds", 1),
+                     ("eval.seed_start", 0), ("eval.repeats", 1), ("eval.max_steps", 1), ("eval.workers", 1),
+                     ("eval.retries", 0), ("eval.videos", 0), ("eval.nvs_frames", 1), ("env.image_size", 8)):
+        _setting(cfg, key, int, low)
+    _setting(cfg, "collect.val_ratio", float, 0.0, 0.9)
+    _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
+    _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
+    if cfg.views.get("in_hand_source") not in IN_HAND_SOURCES:
+        raise ValueError(f"config views.in_hand_source={cfg.views.get('in_hand_source')!r}: expected one of {IN_HAND_SOURCES}")
+    policy_configs(cfg)
+    if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
+        nvs_configs(cfg)
+        sampler = cfg.nvs.get("sampler") or {}
+        if sampler.get("name", "ddim") not in SAMPLER_NAMES:
+            raise ValueError(f"config nvs.sampler.name={sampler.get('name')!r}: expected one of {SAMPLER_NAMES}")
+        _setting(cfg, "nvs.sampler.num_steps", int, 1, none_ok=True)
+        _setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
+
+
+# --------------------------------------------------------------------------------- entry
+def run(cfg: DictConfig) -> None:
+    """Check the whole config, then run ``cfg.stage`` (see module docstring)."""
+    check_config(cfg)
     torch.manual_seed(int(cfg.seed))
     torch.set_num_threads(int(cfg.get("threads") or os.cpu_count() or 1))
     os.environ.setdefault("MUJOCO_GL", "egl")

@@ -44,3 +44,54 @@ def test_cli_prints_composed_config_and_rejects_unknown_values():
     assert bad.returncode != 0
     assert "Could not find 'task/lfit'" in bad.stderr and "mug_cleanup" in bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+# --- the whole config is checked before any work ----------------------------------------------------
+BAD_SETTINGS = [  # override -> the one line that names it
+    ("collect.num_demos=abc", "config collect.num_demos='abc': expected an integer >= 1"),
+    ("collect.num_demos=0", "config collect.num_demos=0: expected an integer >= 1"),
+    ("threads=0", "config threads=0: expected an integer >= 1 (or null)"),
+    ("threads=-1", "config threads=-1: expected an integer >= 1 (or null)"),
+    ("device=cuda:7", "config device='cuda:7': no such CUDA device on this machine"),
+    ("device=tpu", "config device='tpu': expected auto, cpu, cuda or cuda:N"),
+    ("data.root=null", "config data.root=None: expected a directory path"),
+    ("eval.workers=0", "config eval.workers=0: expected an integer >= 1"),
+    ("eval.repeats=1.5", "config eval.repeats=1.5: expected an integer >= 1"),
+    ("eval.pose_noise.rot_deg=500", "config eval.pose_noise.rot_deg=500: expected a number >= 0.0 and <= 180.0"),
+    ("eval.pose_noise.trans_mm=-1", "config eval.pose_noise.trans_mm=-1: expected a number >= 0.0"),
+    ("collect.val_ratio=1.0", "config collect.val_ratio=1.0: expected a number >= 0.0 and <= 0.9"),
+    ("nvs.sampler.name=ddpm", "config nvs.sampler.name='ddpm': expected one of ('ddim', 'dpm', 'student')"),
+    ("nvs.sampler.num_steps=0", "config nvs.sampler.num_steps=0: expected an integer >= 1 (or null)"),
+    ("task.pred_horizon=4", "PolicyConfig.n_action_steps=8: expected in [1, pred_horizon - obs_horizon + 1 = 4]"),
+    ("nvs.model.image_size=17", "NVSConfig 'small': image_size 17 must be a multiple of 4"),
+    ("+policy.train.nmu_steps=3", "config policy.train: unknown key(s) ['nmu_steps']"),
+    ("+nvs.train.budget=3", "config nvs.train: unknown key(s) ['budget']"),
+    ("stage=bogus", "stage='bogus': expected one of collect, nvs, distill, policy, eval, all"),
+]
+
+
+@pytest.mark.parametrize("override,message", BAD_SETTINGS, ids=[o for o, _ in BAD_SETTINGS])
+def test_check_config_names_the_bad_key(override, message):
+    from synih.pipeline import check_config
+
+    with pytest.raises(ValueError) as err:
+        check_config(_compose(override))
+    assert str(err.value).startswith(message), str(err.value)
+
+
+def test_check_config_accepts_every_default_and_profile():
+    from synih.pipeline import check_config
+
+    for task in TASKS:
+        for profile in ("smoke", "cpu", "paper"):
+            check_config(_compose(f"task={task}", f"profile={profile}", "device=cpu"))
+
+
+@pytest.mark.parametrize("override", ["collect.num_demos=abc", "eval.pose_noise.rot_deg=500"])
+def test_cli_prints_a_fixable_mistake_as_one_line_before_any_work(override, tmp_path):
+    out = subprocess.run([sys.executable, "train.py", override, "logger=none", f"data.root={tmp_path}",
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr + out.stdout and "Error executing job" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith(f"error: config {override.split('=')[0]}=")
+    assert list(tmp_path.iterdir()) == [tmp_path / "run"]  # nothing collected or trained

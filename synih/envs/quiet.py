@@ -36,6 +36,7 @@ def import_robosuite():
     if "robosuite" in sys.modules:
         return sys.modules["robosuite"]
     logging.getLogger("robosuite_logs").addFilter(_DropNoise())
+    logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)  # "No OpenGL_accelerate module"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         import robosuite

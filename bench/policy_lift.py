@@ -25,9 +25,11 @@ import torch  # noqa: E402
 
 from synih import keys  # noqa: E402
 from synih.data import load_buffer  # noqa: E402
-from synih.modules.policy import PolicyConfig, cameras_for_views  # noqa: E402
+from synih.modules.policy import PolicyConfig  # noqa: E402
 from synih.training.policy_run import fit_normalizers_from_stats, train_policy  # noqa: E402
 from synih.training.policy_trainer import PolicyTrainer, TrainerConfig  # noqa: E402
+
+CAMERAS = {"av": (keys.AGENTVIEW,), "av_gtih": keys.CAMERAS}  # the policy cameras of conf/views/
 
 
 def parse_args() -> argparse.Namespace:
@@ -61,7 +63,7 @@ def parse_args() -> argparse.Namespace:
 
 def policy_config(a: argparse.Namespace, views: str) -> PolicyConfig:
     return PolicyConfig(
-        objective="fmp", cameras=cameras_for_views(views), image_size=(a.image_size, a.image_size), action_dim=7,
+        objective="fmp", cameras=CAMERAS[views], image_size=(a.image_size, a.image_size), action_dim=7,
         obs_horizon=a.obs_horizon, pred_horizon=a.pred_horizon, n_action_steps=a.n_action_steps, width=a.width,
         stem_pool=False, pool="spatial_softmax", feature_dim=a.feature_dim,
         down_dims=tuple(int(d) for d in a.down_dims.split(",")), num_inference_steps=a.inference_steps,
@@ -126,7 +128,7 @@ def main() -> None:
         run = out / v
         t0 = time.perf_counter()
         log = lambda sc, step, v=v: print(f"[{v}] step {step} " + " ".join(f"{k}={x:.4g}" for k, x in sc.items()), flush=True)
-        policy_dir = train_policy(buffer, policy_config(a, v), trainer_config(a), run, v, logger=log, batch_size=a.batch)
+        policy_dir = train_policy(buffer, policy_config(a, v), trainer_config(a), run, logger=log, batch_size=a.batch)
         train_s = time.perf_counter() - t0
         row = {"views": v, "train_s": train_s, "steps": a.steps}
         if not a.no_eval:

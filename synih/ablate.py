@@ -44,8 +44,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 ABLATION_DIR = ROOT / "conf" / "ablation"
 BASE_TOKEN = "<base>"
-VIEW_LABELS = {"av": "AV", "av_gtih": "AV+GT-IH", "av_synih": "AV+Syn-IH"}
-TWO_STAGE_LABEL = "AV+Syn-IH (two-stage)"
 PLOTS = ("bars", "line")
 
 
@@ -81,8 +79,8 @@ class Ablation:
 
     def __post_init__(self):
         where = f"ablation {self.name}"
-        if not self.views or any(v not in VIEW_LABELS for v in self.views):
-            raise ValueError(f"{where}: views={list(self.views)}, expected a non-empty list of {sorted(VIEW_LABELS)}")
+        if not self.views or not all(isinstance(v, str) and re.fullmatch(r"[A-Za-z0-9_]+", v) for v in self.views):
+            raise ValueError(f"{where}: views={list(self.views)}, expected a non-empty list of view config names")
         if not self.variants:
             raise ValueError(f"{where}: no variants")
         for name, overrides in self.variants.items():
@@ -97,8 +95,9 @@ class Ablation:
         unknown = sorted(set(self.grid) - set(self.variants))
         if unknown:
             raise ValueError(f"{where}: grid names {unknown}, which are not variants ({sorted(self.variants)})")
-        if self.grid and "av_synih" not in self.views:
-            raise ValueError(f"{where}: a grid of synthesized views needs views to include av_synih")
+        if self.grid and not synthesized_views(self.views):
+            raise ValueError(f"{where}: a grid of synthesized views needs a view config whose in_hand_source is nvs "
+                             f"among views={list(self.views)}")
         uses_base = any(BASE_TOKEN in o for ov in self.variants.values() for o in ov)
         if uses_base and self.base is None:
             raise ValueError(f"{where}: variants use {BASE_TOKEN} but there is no `base:` to train it")
@@ -171,6 +170,11 @@ def load_ablation(name: str, directory: Path = ABLATION_DIR) -> Ablation:
         base=None if raw.get("base") is None else tuple(raw["base"]), plot=str(raw.get("plot", "bars")),
         grid=tuple(raw.get("grid") or ()),
     )  # fmt: skip
+
+
+def synthesized_views(views) -> list[str]:
+    """Those of the view configs ``views`` whose in-hand image the synthesizer writes."""
+    return [v for v in views if compose_config([f"views={v}"]).views.in_hand_source == "nvs"]
 
 
 def compose_config(overrides):
@@ -290,7 +294,8 @@ def result_rows(jobs: list[Job], root: Path) -> list[dict]:
         nvs = r.get("nvs") or {}
         noise = r.get("pose_noise") or {}
         rows.append({
-            "job": job.name, "variant": job.variant, "views": r["views"],
+            "job": job.name, "variant": job.variant, "views": r["views"], "label": r.get("label") or r["views"],
+            "source": r.get("in_hand_source"),
             "success_mean": r["success_rate_mean"], "success_std": r["success_rate_std"],
             "two_stage_mean": two.get("success_rate_mean"), "two_stage_std": two.get("success_rate_std"),
             "psnr": nvs.get("psnr"), "ssim": nvs.get("ssim"), "ms_per_frame": nvs.get("ms_per_frame"),
@@ -325,7 +330,7 @@ def format_table(ablation: Ablation, rows: list[dict]) -> str:
     head += ["other overrides"] if any(extra.values()) else []
     lines = [f"**{ablation.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r["variant"], VIEW_LABELS.get(r["views"], r["views"])]
+        cells = [r["variant"], r["label"]]
         if pose:
             cells += ["–" if r[k] is None else f"{r[k]:g}" for k in ("rot_deg", "trans_mm")]
         cells += [_pm(r["success_mean"], r["success_std"]), _pm(r["two_stage_mean"], r["two_stage_std"]),
@@ -354,14 +359,19 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 def bar_values(rows: list[dict]) -> tuple[list[str], list[str], dict]:
-    """(groups = view-config columns, series = variants, {(group, variant): (mean, std)})."""
-    values = {}
+    """(groups = view-config columns, series = variants, {(group, variant): (mean, std)}); the
+    columns in the results table's order (by in-hand source, a two-stage column after its view's)."""
+    from synih.report import SOURCE_ORDER
+
+    values, order = {}, {}
     for r in rows:
-        values[(VIEW_LABELS[r["views"]], r["variant"])] = (r["success_mean"], r["success_std"])
+        key = (SOURCE_ORDER.get(r.get("source"), 1), r["label"])
+        values[(r["label"], r["variant"])] = (r["success_mean"], r["success_std"])
+        order[r["label"]] = (*key, 0)
         if r["two_stage_mean"] is not None:
-            values[(TWO_STAGE_LABEL, r["variant"])] = (r["two_stage_mean"], r["two_stage_std"])
-    order = [*VIEW_LABELS.values(), TWO_STAGE_LABEL]
-    groups = [g for g in order if any(k[0] == g for k in values)]
+            values[(f"{r['label']} (two-stage)", r["variant"])] = (r["two_stage_mean"], r["two_stage_std"])
+            order[f"{r['label']} (two-stage)"] = (*key, 1)
+    groups = sorted(order, key=order.get)
     series = list(dict.fromkeys(r["variant"] for r in rows))
     return groups, series, values
 
@@ -407,7 +417,8 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     from synih.pipeline import SynthesisFactory, demos_path, resolve_device, stage_nvs
     from synih.training.nvs_trainer import image_grid, write_png
 
-    by_variant = {j.variant: j for j in jobs if j.views == "av_synih"}
+    synthesized = set(synthesized_views(ablation.views))
+    by_variant = {j.variant: j for j in jobs if j.views in synthesized}
     columns, inputs = [], None
     for variant in ablation.grid:
         cfg = compose_config(by_variant[variant].overrides)

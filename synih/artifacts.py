@@ -73,3 +73,22 @@ class Artifact:
             fn(self.dir)
             (self.dir / "DONE").touch()
             return self.dir, True
+
+
+def find(root: str | Path, kind: str, **match: Any) -> list[Path]:
+    """The built entries of ``kind`` under ``root`` whose spec has every ``match`` value (e.g.
+    ``find("data/artifacts", "policy", task="lift", cameras=["agentview"])``), newest first: how
+    a notebook picks up the models ``python train.py`` trained."""
+    folder = Path(root) / kind
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no {kind} artifacts here (train one with python train.py)")
+    found = []
+    for d in folder.iterdir():
+        if not (d / "DONE").exists():
+            continue
+        spec = json.loads((d / "spec.json").read_text())
+        if all(spec.get(k) == v for k, v in match.items()):
+            found.append(d)
+    if not found:
+        raise FileNotFoundError(f"{folder}: no built {kind} artifact with {match}")
+    return sorted(found, key=lambda d: (d / "DONE").stat().st_mtime, reverse=True)

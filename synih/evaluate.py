@@ -5,7 +5,7 @@ for every view config, so AV, AV+GT-IH and AV+Syn-IH start from the same initial
 demonstrations use seeds >= 10_000_000 (``synih.data.collect.demo_seed``). Each seed runs
 ``repeats`` trials that differ only in the policy's sampling noise.
 
-Protocols for ``views=av_synih``:
+Protocols for a view config whose in-hand image is synthesized (``in_hand_source: nvs``):
 - ``direct``: the dual-view policy acting on synthesized in-hand views, every trial;
 - ``two_stage`` (the paper's): the AV-only policy first; each failed trial is re-run with the
   dual-view policy on synthesized views, and a recovery counts as a success. A trial is fully
@@ -91,12 +91,13 @@ def error_records(errors, seeds: list[int], success: np.ndarray, what: str) -> l
 
 def build_results(task: str, views: str, backbone: str, seeds: list[int], direct: np.ndarray,
                   av_only: np.ndarray | None = None, nvs: dict | None = None, errors=(), av_only_errors=(),
-                  **extra) -> dict[str, Any]:
-    """The ``results.json`` object (schema of CONTRACTS.md). ``direct`` holds the trials of the
-    ``views`` config itself; for ``av_synih`` pass the AV-only policy's trials as ``av_only``
-    (same seeds and repeats) to add the two-stage protocol. Trials that errored are masked
-    entries (``np.ma``) with one (seed, repeat, message) in ``errors`` / ``av_only_errors``;
-    they are listed under ``errors`` and left out of every rate."""
+                  in_hand_source: str = "render", **extra) -> dict[str, Any]:
+    """The ``results.json`` object. ``direct`` holds the trials of the ``views`` config itself;
+    where the in-hand image is synthesized (``in_hand_source="nvs"``) pass the AV-only policy's
+    trials as ``av_only`` (same seeds and repeats) for the two-stage protocol, and the
+    synthesizer's metrics as ``nvs``. Trials that errored are masked entries (``np.ma``) with one
+    (seed, repeat, message) in ``errors`` / ``av_only_errors``; they are listed under ``errors``
+    and left out of every rate."""
     direct = np.ma.asarray(direct)
     if direct.ndim != 2 or direct.shape[0] != len(seeds):
         raise ValueError(f"results: trials of shape {direct.shape}, expected [{len(seeds)} seeds, repeats]")
@@ -104,15 +105,19 @@ def build_results(task: str, views: str, backbone: str, seeds: list[int], direct
                                "seeds": [int(s) for s in seeds], "repeats": int(direct.shape[1]),
                                **success_summary(direct), "errors": error_records(errors, seeds, direct, views)}
     results["protocols"] = {"direct": success_summary(direct)}
-    if views == "av_synih":
-        if av_only is None:
-            raise ValueError("results for views=av_synih need the AV-only trials for the two_stage protocol")
+    results["in_hand_source"] = in_hand_source
+    if in_hand_source == "nvs" and av_only is None:
+        raise ValueError(f"results for views={views} (synthesized in-hand view) need the AV-only trials for the "
+                         "two_stage protocol")
+    if av_only is not None:
         combined, recoveries = two_stage(av_only, direct)
         results["protocols"]["two_stage"] = {
             **success_summary(combined), "recoveries": recoveries,
             "av_only": {**success_summary(av_only), "errors": error_records(av_only_errors, seeds, av_only, "av_only")}}
+    if in_hand_source == "nvs":
         if nvs is None or not {"psnr", "ssim", "ms_per_frame"} <= set(nvs):
-            raise ValueError("results for views=av_synih need nvs metrics psnr, ssim and ms_per_frame")
+            raise ValueError(f"results for views={views} (synthesized in-hand view) need nvs metrics psnr, ssim and "
+                             "ms_per_frame")
     if nvs is not None:
         results["nvs"] = {k: float(v) if isinstance(v, (int, float, np.floating)) else v for k, v in nvs.items()}
     results.update(extra)

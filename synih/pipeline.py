@@ -237,20 +237,26 @@ def frozen_nvs(cfg: DictConfig) -> Path:
 
 
 # --------------------------------------------------------------------------------- policy
-def policy_cameras(views: str) -> tuple[str, ...]:
-    from synih.modules.policy import cameras_for_views
+def av_only_cameras(cfg: DictConfig) -> tuple[str, ...]:
+    """The view config's policy cameras without the in-hand one: the policy of the two-stage
+    protocol's first stage (it acts before any in-hand image exists)."""
+    from synih import keys
 
-    return cameras_for_views(views)
+    cameras = tuple(c for c in cfg.views.policy_cameras if c != keys.EYE_IN_HAND)
+    if not cameras:
+        raise ValueError(f"views={cfg.views.name}: the two-stage protocol needs a camera besides the in-hand one")
+    return cameras
 
 
-def policy_spec(cfg: DictConfig, views: str, data_fp: dict) -> dict:
-    return {"task": cfg.task.name, "data": data_fp, "cameras": list(policy_cameras(views)),
+def policy_spec(cfg: DictConfig, cameras: tuple[str, ...], data_fp: dict) -> dict:
+    return {"task": cfg.task.name, "data": data_fp, "cameras": list(cameras),
             "backbone": _plain(cfg.backbone), "policy": _plain(cfg.policy), "pred_horizon": cfg.task.pred_horizon,
             "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
 
 
-def policy_configs(cfg: DictConfig):
-    """(PolicyConfig, TrainerConfig) from ``policy``, ``backbone`` and ``task`` (each validated)."""
+def policy_configs(cfg: DictConfig, cameras: tuple[str, ...] | None = None):
+    """(PolicyConfig, TrainerConfig) from ``policy``, ``backbone``, ``task`` and the cameras
+    (default: the view config's ``policy_cameras``), each validated."""
     from synih.modules.policy import PolicyConfig
     from synih.training.policy_trainer import TrainerConfig
 
@@ -259,29 +265,32 @@ def policy_configs(cfg: DictConfig):
     size = int(cfg.env.image_size)
     hw = tuple(int(v) for v in (cfg.task.get("image_hw") or (size, size)))  # real-robot tasks: the recorded size
     policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
-                                image_size=hw, pred_horizon=int(cfg.task.pred_horizon))
+                                image_size=hw, pred_horizon=int(cfg.task.pred_horizon),
+                                cameras=tuple(cameras or cfg.views.policy_cameras))
     trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
     return policy_cfg, trainer_cfg
 
 
-def stage_policy(cfg: DictConfig, views: str | None = None) -> Path:
-    """Train (or reuse) the policy for ``views`` (default ``cfg.views.name``); av_gtih and
-    av_synih map to the same dual-view policy. Returns the EMA policy directory."""
+def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Path:
+    """Train (or reuse) the policy reading ``cameras`` (default: the view config's
+    ``policy_cameras``), so view configs with the same cameras (the real or the synthesized
+    in-hand view) share one policy. Returns the EMA policy directory."""
     from synih.artifacts import Artifact
     from synih.training.policy_run import train_policy
 
-    views = views or cfg.views.name
+    cameras = tuple(cameras or cfg.views.policy_cameras)
+    reads = "+".join(cameras)
     buffer, fp = _buffer(cfg)
-    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, views, fp))
+    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, cameras, fp))
     if art.done:
-        print(f"[policy] reusing {art.dir} ({views})")
+        print(f"[policy] reusing {art.dir} ({reads})")
         return art.dir / "policy"
-    policy_cfg, trainer_cfg = policy_configs(cfg)
+    policy_cfg, trainer_cfg = policy_configs(cfg, cameras)
 
-    train_logged(cfg, art, f"policy-{cfg.task.name}-{views}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
-                 lambda d, logger: train_policy(buffer, policy_cfg, trainer_cfg, d, views, logger=logger,
+    train_logged(cfg, art, f"policy-{cfg.task.name}-{reads}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
+                 lambda d, logger: train_policy(buffer, policy_cfg, trainer_cfg, d, logger=logger,
                                                 batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed)),
-                 f"[policy] trained {views} {cfg.backbone.name} on {cfg.task.name}")
+                 f"[policy] trained {reads} {cfg.backbone.name} on {cfg.task.name}")
     return art.dir / "policy"
 
 
@@ -311,13 +320,13 @@ def stage_eval(cfg: DictConfig) -> Path:
                         seed=int(cfg.eval.seed_start))
     kw = dict(seeds=seeds, repeats=int(cfg.eval.repeats), max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers),
               retries=int(cfg.eval.retries))
-    policy_dir = stage_policy(cfg, views)
+    policy_dir = stage_policy(cfg)
     nvs_metrics, av_only, transform = None, None, None
     if cfg.views.in_hand_source == "nvs":
         nvs_dir = synthesizer_dir(cfg)
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
-        av_only = evaluate_cached(stage_policy(cfg, "av"), env_cfg, {**kw, "progress": f"eval {cfg.task.name} AV-only"})
+        av_only = evaluate_cached(stage_policy(cfg, av_only_cameras(cfg)), env_cfg, {**kw, "progress": f"eval {cfg.task.name} AV-only"})
     transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
     label = f"eval {cfg.task.name} {views}"
@@ -335,7 +344,8 @@ def stage_eval(cfg: DictConfig) -> Path:
                             av_only=av_only.success if av_only else None, nvs=nvs_metrics, errors=direct.errors,
                             av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
                             profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
-                            policy_cameras=list(cfg.views.policy_cameras), **pose_noise_fields(cfg))
+                            label=cfg.views.get("label", views), policy_cameras=list(cfg.views.policy_cameras),
+                            **pose_noise_fields(cfg))
     path = write_results(run_dir(), results)
     if cfg.results.get("dir"):
         print(f"[eval] results also -> {publish(results, cfg.results.dir, cfg.profile_name, cfg.results.get('arm'))}")
@@ -442,8 +452,8 @@ def with_pose_noise(cfg: DictConfig, factory: "SynthesisFactory | None"):
     if noise["rot_deg"] == 0 and noise["trans_mm"] == 0:
         return factory
     if factory is None:
-        raise ValueError(f"eval.pose_noise={noise}: views={cfg.views.name} synthesizes nothing, "
-                         "so a pose error changes nothing (use views=av_synih)")
+        raise ValueError(f"eval.pose_noise={noise}: views={cfg.views.name} synthesizes nothing, so a pose error "
+                         "changes nothing (use a view config whose in_hand_source is nvs)")
     return PoseNoiseFactory(factory, **noise)
 
 

@@ -16,8 +16,28 @@ import json
 import os
 from pathlib import Path
 
-COLUMNS = [("av", "direct", "AV"), ("av_gtih", "direct", "AV+GT-IH"), ("av_synih", "direct", "AV+Syn-IH"),
-           ("av_synih", "two_stage", "AV+Syn-IH (two-stage)")]
+SOURCE_ORDER = {"none": 0, "render": 1, "nvs": 2}  # columns: no in-hand view, the real one, the synthesized one
+
+
+def columns(result: dict) -> list[tuple[tuple[str, str], tuple]]:
+    """The table columns of one result: ((views, protocol), sort key). Columns are keyed by the
+    view config's name and ordered by its in-hand source; a synthesized view adds the two-stage
+    protocol's column after its direct one."""
+    order = (SOURCE_ORDER.get(result.get("in_hand_source"), 1), result["views"])
+    out = [((result["views"], "direct"), (*order, 0))]
+    if "two_stage" in result.get("protocols", {}):
+        out.append(((result["views"], "two_stage"), (*order, 1)))
+    return out
+
+
+def column_labels(results: list[dict]) -> dict[tuple[str, str], str]:
+    """(views, protocol) -> header: the view config's ``label`` (its name where no result of it
+    carries one), ``(two-stage)`` appended for that protocol."""
+    names = {}
+    for r in results:
+        names[r["views"]] = r.get("label") or names.get(r["views"]) or r["views"]
+    return {(v, p): name + (" (two-stage)" if p == "two_stage" else "") for v, name in names.items()
+            for p in ("direct", "two_stage")}
 
 
 RESULT_KEYS = ("task", "views", "seeds", "success")
@@ -87,29 +107,27 @@ def check_consistency(results: list[dict]) -> list[str]:
     return problems
 
 
-def _cells(results: list[dict]) -> dict[tuple[str, str], dict]:
-    """(task, column label) -> {mean, std, backbone, nvs}; the last run wins on duplicates."""
-    cells = {}
+def _cells(results: list[dict]) -> tuple[dict[tuple[str, str], dict], list[str]]:
+    """(task, column header) -> {mean, std, n, repeats, errors, nvs}, and the headers in table
+    order; the last run wins on duplicates."""
+    cells, order = {}, {}
+    label = column_labels(results)
     for r in results:
-        for views, protocol, label in COLUMNS:
-            if r["views"] != views:
-                continue
-            p = r.get("protocols", {}).get(protocol) if protocol != "direct" else r
-            if p is None:
-                continue
+        for column, key in columns(r):
+            p = r if column[1] == "direct" else r["protocols"][column[1]]
             n, repeats = len(r["seeds"]), r.get("repeats") or len(r["success"][0])
-            cells[(r["task"], label)] = {"mean": p["success_rate_mean"], "std": p["success_rate_std"],
-                                         "n": n, "repeats": repeats, "errors": n * repeats - p.get("trials", n * repeats),
-                                         "nvs": r.get("nvs")}
-    return cells
+            cells[(r["task"], label[column])] = {"mean": p["success_rate_mean"], "std": p["success_rate_std"],
+                                                 "n": n, "repeats": repeats,
+                                                 "errors": n * repeats - p.get("trials", n * repeats), "nvs": r.get("nvs")}
+            order[label[column]] = key
+    return cells, sorted(order, key=order.get)
 
 
 def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the results table (tasks x view configs, ``mean ± std`` success,
     NVS metrics), as strings; shared by the Markdown table and the W&B table."""
-    cells = _cells(results)
+    cells, labels = _cells(results)
     tasks = sorted({t for t, _ in cells})
-    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
     rows = []
     for t in tasks:
         row = [t]
@@ -129,16 +147,17 @@ def format_results(results: list[dict]) -> str:
     header, rows = table_rows(results)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
-    n = {(c["n"], c["repeats"]) for c in _cells(results).values()}
+    cells = _cells(results)[0]
+    n = {(c["n"], c["repeats"]) for c in cells.values()}
     lines.append("")
     lines.append("success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sorted(n)))
-    if any(c["errors"] for c in _cells(results).values()):
+    if any(c["errors"] for c in cells.values()):
         lines.append("(N err): trials whose eval worker kept crashing, left out of the rate (see results.json errors)")
     return "\n".join(lines)
 
 
 def write_csv(results: list[dict], path: Path) -> None:
-    cells = _cells(results)
+    cells = _cells(results)[0]
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
@@ -150,9 +169,8 @@ def write_csv(results: list[dict], path: Path) -> None:
 
 def bar_chart(results: list[dict], path: Path) -> None:
     """The paper's grouped bars: one group per task, one bar per view config, ±1 std error bars."""
-    cells = _cells(results)
+    cells, labels = _cells(results)
     tasks = sorted({t for t, _ in cells})
-    labels = [label for _, _, label in COLUMNS if any((t, label) in cells for t in tasks)]
     grouped_bars(tasks, labels, {k: (c["mean"], c["std"]) for k, c in cells.items()}, path)
 
 

@@ -224,10 +224,14 @@ def test_a_job_with_the_config_of_another_sweeps_finished_job_reuses_its_results
 
 
 # ------------------------------------------------------------------------------------ reports
+VIEW_CONFIGS = {"av": ("none", "AV"), "av_gtih": ("render", "AV+GT-IH"), "av_synih": ("nvs", "AV+Syn-IH")}  # conf/views/
+
+
 def write_job(root, job: str, views: str, direct, av_only=None, nvs=None, **extra) -> None:
     seeds = list(range(len(direct)))
+    source, label = VIEW_CONFIGS[views]
     r = build_results("lift", views, "fmp", seeds, np.array(direct), av_only=None if av_only is None else np.array(av_only),
-                      nvs=nvs, **extra)
+                      nvs=nvs, in_hand_source=source, label=label, **extra)
     write_results(root / job, r)
 
 

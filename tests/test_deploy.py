@@ -15,6 +15,7 @@ import yaml
 from PIL import Image
 from tensordict import TensorDict
 
+from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.data import schema
 from synih.data.hdf5 import DemoWriter, Episode
@@ -23,7 +24,7 @@ from synih.envs import EnvConfig, make_env
 from synih.envs.sim_robot import SimRobot
 from synih.modules.checkpoint import save_checkpoint
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, save_nvs
-from synih.modules.policy import PolicyConfig, VisuomotorPolicy, cameras_for_views
+from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor
 from synih.robot import CameraRig, Observation
 from synih.rollout import make_eval_env
@@ -35,7 +36,7 @@ OBS_H, N_ACT = 2, 4
 def tiny_policy(views: str = "av_synih") -> VisuomotorPolicy:
     torch.manual_seed(0)
     cfg = PolicyConfig(
-        cameras=cameras_for_views(views), image_size=(SIZE, SIZE), action_dim=7, stem_pool=False,
+        cameras=VIEW_CAMERAS[views], image_size=(SIZE, SIZE), action_dim=7, stem_pool=False,
         obs_horizon=OBS_H, pred_horizon=8, n_action_steps=N_ACT, width=8, feature_dim=16, num_keypoints=8,
         down_dims=(16, 32), time_embed_dim=16, num_inference_steps=2,
     )  # fmt: skip

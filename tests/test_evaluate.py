@@ -41,7 +41,7 @@ def test_two_stage_counts_recoveries_only_on_av_failures():
 def test_results_schema_for_av_synih(tmp_path):
     direct = np.array([[1, 1, 0], [0, 1, 1]])
     av = np.array([[1, 0, 0], [0, 0, 1]])
-    res = build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av,
+    res = build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av, in_hand_source="nvs",
                         nvs={"psnr": 22.5, "ssim": 0.9, "ms_per_frame": 12.0})
     path = write_results(tmp_path, res)
     back = json.loads(path.read_text())
@@ -52,9 +52,9 @@ def test_results_schema_for_av_synih(tmp_path):
     assert back["protocols"]["two_stage"]["recoveries"] == 2
     assert back["protocols"]["two_stage"]["success"] == [[1, 1, 0], [0, 1, 1]]
     with pytest.raises(ValueError, match="AV-only"):
-        build_results("lift", "av_synih", "fmp", [0, 1], direct)
+        build_results("lift", "av_synih", "fmp", [0, 1], direct, in_hand_source="nvs")
     with pytest.raises(ValueError, match="nvs metrics"):
-        build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av)
+        build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av, in_hand_source="nvs")
 
 
 def test_errored_trials_are_left_out_of_every_rate_and_listed():
@@ -69,7 +69,7 @@ def test_errored_trials_are_left_out_of_every_rate_and_listed():
     # (6, 0): the AV trial errored -> error, whatever the dual-view trial did
     assert combined.tolist() == [[1, 1], [1, None], [None, 1]] and recoveries == 3
     errors = [(5, 1, "worker died")]
-    res = build_results("lift", "av_synih", "fmp", [4, 5, 6], direct, av_only=av, errors=errors,
+    res = build_results("lift", "av_synih", "fmp", [4, 5, 6], direct, av_only=av, errors=errors, in_hand_source="nvs",
                         av_only_errors=[(6, 0, "worker died")], nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 3.0})
     assert res["errors"] == [{"seed": 5, "repeat": 1, "message": "worker died"}]
     assert res["protocols"]["two_stage"]["av_only"]["errors"][0]["seed"] == 6
@@ -98,11 +98,15 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
     seeds = [0, 1]
     runs = {"av": np.array([[1, 0], [0, 0]]), "av_gtih": np.array([[1, 1], [1, 0]]),
             "av_synih": np.array([[1, 1], [0, 1]])}
-    for i, (views, s) in enumerate(runs.items()):
+    sources = {"av": ("none", "AV"), "av_gtih": ("render", "AV+GT-IH"), "av_synih": ("nvs", "AV+Syn-IH")}
+    for i, (views, s) in enumerate(reversed(runs.items())):  # any order: columns follow the in-hand source
         kw = dict(av_only=runs["av"], nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0}) if views == "av_synih" else {}
-        write_results(tmp_path / str(i), build_results("lift", views, "fmp", seeds, s, **kw))
+        source, label = sources[views]
+        write_results(tmp_path / str(i), build_results("lift", views, "fmp", seeds, s, in_hand_source=source,
+                                                       label=label, **kw))
     main([str(tmp_path)])
     table = (tmp_path / "results.md").read_text()
+    assert "| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | NVS PSNR / SSIM | NVS ms/frame |" in table
     assert "| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 21.00 dB / 0.800 | 5.0 |" in table
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].startswith("task,config") and len(rows) == 5

@@ -23,7 +23,8 @@ def _train(*overrides, cwd=ROOT):
 def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     data = f"data.root={tmp_path / 'data'}"
     first = _train(data, f"hydra.run.dir={tmp_path / 'run1'}")
-    for stage in ("[collect] 3 demos", "[nvs] trained", "[policy] trained av_synih", "[policy] trained av fmp"):
+    for stage in ("[collect] 3 demos", "[nvs] trained", "[policy] trained agentview+robot0_eye_in_hand fmp",
+                  "[policy] trained agentview fmp"):
         assert stage in first, first
     res = json.loads((tmp_path / "run1" / "results.json").read_text())
     assert res["task"] == "lift" and res["views"] == "av_synih" and res["backbone"] == "fmp"

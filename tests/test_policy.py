@@ -20,11 +20,12 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 from torchrl.envs.transforms import Compose
 
+from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint
 from synih.modules.encoders import ViewEncoder
 from synih.modules.normalizer import LinearNormalizer
-from synih.modules.policy import FlowMatching, PolicyConfig, VisuomotorPolicy, cameras_for_views, load_policy
+from synih.modules.policy import FlowMatching, PolicyConfig, VisuomotorPolicy, load_policy
 from synih.modules.policy_module import ACTION_CHUNK, PolicyActor, chunk_executor, obs_history_transforms
 from synih.modules.resnet import ResNet18
 from synih.modules.unet1d import ConditionalUnet1D, SinusoidalEmbedding
@@ -42,7 +43,7 @@ def _one_thread():
 
 def tiny_config(views: str = "av_gtih", objective: str = "fmp", **kw) -> PolicyConfig:
     base = dict(
-        objective=objective, cameras=cameras_for_views(views), image_size=(24, 24), action_dim=4, stem_pool=False,
+        objective=objective, cameras=VIEW_CAMERAS[views], image_size=(24, 24), action_dim=4, stem_pool=False,
         obs_horizon=2, pred_horizon=8, n_action_steps=4, width=8, feature_dim=16, num_keypoints=8,
         down_dims=(16, 32), time_embed_dim=16, num_inference_steps=4,
     )  # fmt: skip
@@ -130,7 +131,7 @@ def test_policy_shapes_per_view_config_and_backbone(views, objective):
     cfg = tiny_config(views, objective)
     batch = make_batch(cfg, 3)
     policy = fitted_policy(cfg, batch)
-    assert list(policy.encoder.views) == list(cameras_for_views(views))
+    assert list(policy.encoder.views) == list(VIEW_CAMERAS[views])
     loss = policy.compute_loss(batch)
     assert loss.ndim == 0 and torch.isfinite(loss)
     policy.eval()
@@ -369,8 +370,8 @@ def test_policy_config_validates():
         tiny_config(pred_horizon=6, down_dims=(16, 32, 64))
     with pytest.raises(ValueError, match="objective"):
         tiny_config(objective="gan")
-    with pytest.raises(ValueError, match="views"):
-        cameras_for_views("ih")
+    with pytest.raises(ValueError, match="cameras"):
+        tiny_config(cameras=("wrist",))
     assert math.isclose(PolicyConfig.from_dict(tiny_config().to_dict()).crop_ratio, 0.9)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import signal
@@ -12,16 +13,17 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.envs import EnvConfig, RobosuiteEnv, make_env
-from synih.modules.policy import PROPRIO_DIMS, PolicyConfig, VisuomotorPolicy, cameras_for_views
+from synih.modules.policy import PROPRIO_DIMS, PolicyConfig, VisuomotorPolicy
 from synih.modules.policy_module import ACTION_CHUNK, PolicyActor
 from synih.rollout import evaluate_policy, first_episode_success, make_eval_env, run_trial, trial_seed
 
 
 def tiny_policy(views: str = "av_gtih") -> VisuomotorPolicy:
     cfg = PolicyConfig(
-        cameras=cameras_for_views(views), image_size=(32, 32), action_dim=7, obs_horizon=2, pred_horizon=8,
+        cameras=VIEW_CAMERAS[views], image_size=(32, 32), action_dim=7, obs_horizon=2, pred_horizon=8,
         n_action_steps=4, width=8, stem_pool=False, feature_dim=16, num_keypoints=8, down_dims=(16, 32),
         time_embed_dim=16, num_inference_steps=2,
     )  # fmt: skip
@@ -139,10 +141,10 @@ def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_
     from synih.training.policy_run import train_policy
     from synih.training.policy_trainer import TrainerConfig
 
-    cfg = tiny_policy().config  # cameras are replaced by those of `views`
+    cfg = dataclasses.replace(tiny_policy().config, cameras=VIEW_CAMERAS["av"])
     tcfg = TrainerConfig(num_steps=4, warmup_steps=1, checkpoint_every=2, val_every=2, log_every=1)
     logs = []
-    out = train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", "av", logger=lambda s, step: logs.append(step), batch_size=4)
+    out = train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", logger=lambda s, step: logs.append(step), batch_size=4)
     policy = load_policy(out)
     assert out == tmp_path / "run" / "policy" and policy.config.cameras == (keys.AGENTVIEW,)
     stats = lift_buffer.stats()
@@ -153,11 +155,11 @@ def test_train_policy_fits_stats_trains_resumes_and_returns_the_ema_policy(lift_
     assert torch.allclose(ends[1][moving], stats["max"][keys.ACTION][moving], atol=1e-5)
     assert logs and max(logs) == 4
     logs.clear()
-    assert train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", "av", logger=lambda s, step: logs.append(step)) == out
+    assert train_policy(lift_buffer, cfg, tcfg, tmp_path / "run", logger=lambda s, step: logs.append(step)) == out
     assert logs == []  # finished run: resumed at step 4, nothing retrained
     with pytest.raises(ValueError, match="image_size"):
         bad = PolicyConfig(**{**cfg.to_dict(), "image_size": (48, 48)})
-        train_policy(lift_buffer, bad, tcfg, tmp_path / "bad", "av")
+        train_policy(lift_buffer, bad, tcfg, tmp_path / "bad")
 
 
 @pytest.mark.slow

@@ -2,6 +2,7 @@
 # render the in-hand camera; the NVS transform writes the image the policy reads. The policy is the
 # same one trained for av_gtih.
 name: av_synih
+label: AV+Syn-IH            # how tables and charts name it
 policy_cameras: [agentview, robot0_eye_in_hand]
 render_cameras: [agentview]
 in_hand_source: nvs

@@ -30,19 +30,11 @@ from synih.modules.unet1d import ConditionalUnet1D
 
 OBJECTIVES = ("fmp", "dp")
 INTEGRATORS = ("euler", "midpoint")
-VIEWS = {"av": (keys.AGENTVIEW,), "av_gtih": keys.CAMERAS, "av_synih": keys.CAMERAS}
 IMAGE_KEYS = {keys.AGENTVIEW: keys.AV_IMAGE, keys.EYE_IN_HAND: keys.IH_IMAGE}
 PROPRIO_DIMS = {keys.EEF_POS: 3, keys.EEF_QUAT: 4, keys.GRIPPER_QPOS: 2}
 
 # net(x [B, T, A], t [B], cond [B, C] or None) -> [B, T, A]
 VelocityNet = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None], torch.Tensor]
-
-
-def cameras_for_views(views: str) -> tuple[str, ...]:
-    """The policy's cameras for a ``views`` config name: av -> AV only, av_gtih/av_synih -> AV + IH."""
-    if views not in VIEWS:
-        raise ValueError(f"views={views!r}: expected one of {sorted(VIEWS)}")
-    return VIEWS[views]
 
 
 def _noise(shape: tuple[int, ...], generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:

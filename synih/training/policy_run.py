@@ -13,7 +13,7 @@ import torch
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
-from synih.modules.policy import PolicyConfig, VisuomotorPolicy, cameras_for_views
+from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 from synih.training.policy_trainer import Logger, PolicyTrainer, TrainerConfig
 
 NUM_VAL_BATCHES = 4
@@ -48,16 +48,13 @@ def train_policy(
     policy_cfg: PolicyConfig,
     trainer_cfg: TrainerConfig,
     run_dir,
-    views: str,
     logger: Logger | None = None,
     *,
     batch_size: int = 64,
     seed: int = 0,
 ) -> Path:
-    """Train (or resume, or just return) the policy for ``views`` and return its EMA policy dir.
-
-    ``views`` decides the cameras (av -> AV, av_gtih / av_synih -> AV + IH, the same policy);
-    ``policy_cfg.cameras`` is replaced by them. Batches: ``buffer.policy_windows`` with
+    """Train (or resume, or just return) the policy of ``policy_cfg`` (its ``cameras`` are the
+    images it reads) and return its EMA policy dir. Batches: ``buffer.policy_windows`` with
     ``action_horizon = n_action_steps``; the sampler is seeded by (``seed``, resume step), so a
     resumed run does not replay the batches it already saw. Validation: ``NUM_VAL_BATCHES``
     fixed batches of the valid split, if there is one. ``batch_size`` is an argument because
@@ -66,7 +63,7 @@ def train_policy(
     """
     if batch_size < 1:
         raise ValueError(f"train_policy batch_size={batch_size}: expected >= 1")
-    config = dataclasses.replace(policy_cfg, cameras=cameras_for_views(views))
+    config = policy_cfg
     check_buffer_fits(buffer, config)
     torch.manual_seed(seed)
     policy = fit_normalizers_from_stats(VisuomotorPolicy(config), buffer)

@@ -18,11 +18,11 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+import robosuite  # noqa: E402
+from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
 import synih.envs.experts  # noqa: E402,F401  (registers every expert)
 import synih.envs.tasks  # noqa: E402,F401  (registers the Coffee / MugCleanup envs)
-import robosuite  # noqa: E402
-from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from synih.envs.experts import make_expert, run_expert_episode, supported_tasks  # noqa: E402
 
 DEFAULT_HORIZON = {"Coffee": 400, "MugCleanup": 500}

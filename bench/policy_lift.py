@@ -143,7 +143,7 @@ def main() -> None:
             print(f"[{v}] success {int(ok.sum())}/{ok.size} per seed {ok[:, 0].tolist()}", flush=True)
         rows.append(row)
         (run / "bench.json").write_text(json.dumps({**row, "settings": settings}))
-    print(f"\n| views | success | train s | steps | eval s | settings |\n|---|---|---|---|---|---|")
+    print("\n| views | success | train s | steps | eval s | settings |\n|---|---|---|---|---|---|")
     for r in rows:
         succ = f"{sum(map(sum, r['success']))}/{a.eval_seeds * a.repeats} ({r['rate']:.0%})" if "success" in r else "-"
         print(f"| {r['views']} | {succ} | {r['train_s']:.0f} | {r['steps']} | {r.get('eval_s', 0):.0f} | {settings} |")

@@ -11,8 +11,10 @@ the reader runs with ``load_next_obs=False``.
 """
 import os
 import sys
+
 sys.path.append(os.environ.get("ROBOMIMIC_PATH", "/tmp/rm"))
 import types
+
 # robomimic 0.3 imports torchvision for its image models only; the dataset reader does not use it.
 tv = types.ModuleType("torchvision"); tv.__path__ = []
 for sub in ("transforms", "models", "transforms.functional", "ops"):
@@ -25,9 +27,10 @@ for n in ("Lambda", "Compose", "ColorJitter", "RandomCrop", "CenterCrop", "Resiz
     setattr(sys.modules["torchvision.transforms"], n, _Any)
 sys.modules["torchvision.transforms"].functional = sys.modules["torchvision.transforms.functional"]
 sys.modules["torchvision"] = tv
-import robomimic.utils.obs_utils as ObsUtils
 import robomimic.utils.file_utils as FileUtils
+import robomimic.utils.obs_utils as ObsUtils
 from robomimic.utils.dataset import SequenceDataset
+
 path = sys.argv[1]
 ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"],
                                                       "rgb": ["agentview_image", "robot0_eye_in_hand_image"]}})

@@ -18,12 +18,12 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+import robosuite  # noqa: E402
 from PIL import Image  # noqa: E402
+from robosuite.controllers import load_composite_controller_config  # noqa: E402
 
 import synih.envs.experts  # noqa: E402,F401  (registers every expert)
 import synih.envs.tasks  # noqa: E402,F401
-import robosuite  # noqa: E402
-from robosuite.controllers import load_composite_controller_config  # noqa: E402
 from synih import keys  # noqa: E402
 from synih.envs.experts import make_expert  # noqa: E402
 

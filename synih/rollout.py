@@ -36,10 +36,10 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tqdm.auto import tqdm
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Compose, RenameTransform, Transform
+from tqdm.auto import tqdm
 
 from synih import keys
 from synih.envs import EnvConfig, make_env

@@ -20,8 +20,18 @@ from torchrl.envs.transforms import Compose, RenameTransform
 from torchrl.envs.utils import check_env_specs
 
 from synih import keys
-from synih.ablate import (Ablation, Job, available, bar_values, compose_config, is_done, load_ablation, main, nvs_grid,
-                          report)
+from synih.ablate import (
+    Ablation,
+    Job,
+    available,
+    bar_values,
+    compose_config,
+    is_done,
+    load_ablation,
+    main,
+    nvs_grid,
+    report,
+)
 from synih.envs import EnvConfig, make_env
 from synih.evaluate import build_results, write_results
 from synih.geometry import check_se3, invert_se3
@@ -200,8 +210,9 @@ def test_a_job_counts_as_done_only_with_results_and_the_same_overrides(tmp_path)
 
 
 def test_a_job_with_the_config_of_another_sweeps_finished_job_reuses_its_results(tmp_path, monkeypatch):
-    import synih.ablate as ablate
     from omegaconf import OmegaConf
+
+    import synih.ablate as ablate
 
     ran = []
     monkeypatch.setattr(ablate, "_train", lambda cmd, what: ran.append(what))

@@ -402,7 +402,7 @@ def test_buffer_is_cached_and_rebuilt_when_the_source_changes(demos, tmp_path):
 
 
 def test_policy_windows_pad_at_episode_start_and_end(demos, buffer):
-    O, P, A = 2, 16, 8
+    O, P, A = 2, 16, 8  # noqa: E741  (obs / pred / action horizons, as in the docstring's formula)
     pw = buffer.policy_windows("train", batch_size=5, obs_horizon=O, pred_horizon=P, action_horizon=A)
     with open_dataset(demos) as r:
         eps = [r.tensordict(n) for n in r.mask("train")]

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import VIEW_CAMERAS
 from PIL import Image
 from tensordict import TensorDict
 
-from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.data import schema
 from synih.data.hdf5 import DemoWriter, Episode

@@ -7,13 +7,12 @@ import json
 import h5py
 import numpy as np
 import pytest
+from rosbags.typesys import Stores, get_typestore
 
 from synih.data.calibration import load_calibration, project, reprojection_error
 from synih.data.import_bag import ImportConfig, Topics, import_bags, main
 from synih.data.validate import validate_dataset
 from synih.geometry import invert_se3, look_at, make_se3, quat_xyzw_to_matrix, relative_pose
-
-from rosbags.typesys import Stores, get_typestore
 
 N_FRAMES = 12
 GAP = (5, 6)  # in-hand frames missing from the bag

@@ -4,12 +4,11 @@ interactions, state replay from the model xml, the TorchRL env route, and the ex
 
 import numpy as np
 import pytest
+import robosuite
+from robosuite.controllers import load_composite_controller_config
 from scipy.spatial.transform import Rotation
 
 import synih.envs.tasks  # noqa: F401  (registers Coffee and MugCleanup with robosuite)
-import robosuite
-from robosuite.controllers import load_composite_controller_config
-
 from synih.envs.tasks.coffee import LID_CLOSED_MAX
 from synih.envs.tasks.mug_cleanup import DRAWER_CLOSED_MIN
 

@@ -12,12 +12,12 @@ import torch.nn.functional as F
 from peft.tuners.tuners_utils import BaseTunerLayer
 from tensordict import TensorDict
 from torch import nn
+from zeronvs_fixture import tiny_config, tiny_zeronvs_state_dict, write_tiny_zeronvs_checkpoint
 
 from synih import keys
 from synih.modules.lora import TARGET_MODULES, attach_lora, load_lora, prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, load_nvs, load_zeronvs, save_nvs
 from synih.modules.zeronvs_loader import ema_name, load_zeronvs_into, read_zeronvs_state_dict
-from zeronvs_fixture import tiny_config, tiny_zeronvs_state_dict, write_tiny_zeronvs_checkpoint
 
 torch.set_num_threads(1)
 

@@ -16,7 +16,13 @@ from synih.data.buffer import load_buffer
 from synih.modules.checkpoint import load_extra_state
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, load_nvs
 from synih.pipeline import synthesis_kwargs
-from synih.training.nvs_distill import DistillConfig, StudentDistiller, distill_nvs, sampler_rollout, student_from_teacher
+from synih.training.nvs_distill import (
+    DistillConfig,
+    StudentDistiller,
+    distill_nvs,
+    sampler_rollout,
+    student_from_teacher,
+)
 from synih.training.nvs_trainer import nvs_batch
 
 TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),

@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import VIEW_CAMERAS
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.utils import check_env_specs
 from torchrl.envs.transforms import Compose
+from torchrl.envs.utils import check_env_specs
 
-from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint
 from synih.modules.encoders import ViewEncoder

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import VIEW_CAMERAS
 from tensordict import TensorDict
 
-from conftest import VIEW_CAMERAS
 from synih import keys
 from synih.envs import EnvConfig, RobosuiteEnv, make_env
 from synih.modules.policy import PROPRIO_DIMS, PolicyConfig, VisuomotorPolicy

@@ -6,7 +6,6 @@ The glue between :class:`synih.data.DemoBuffer` and :class:`PolicyTrainer` that 
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import torch

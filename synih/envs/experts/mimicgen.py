@@ -30,7 +30,6 @@ from synih.envs.experts.base import (
 )
 from synih.envs.experts.registry import register_expert
 
-
 _Q7_SOFT_LIMIT = 2.2  # rad; the Panda's last joint stops at +-2.9
 
 

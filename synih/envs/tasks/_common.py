@@ -9,7 +9,6 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 
 import numpy as np
-
 from robosuite.models.arenas import TableArena
 from robosuite.utils.observables import Observable, sensor
 from robosuite.utils.transform_utils import convert_quat

@@ -13,7 +13,6 @@ the pod's axis centre within (holder radius - pod radius) of the holder axis, it
 from __future__ import annotations
 
 import numpy as np
-
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.objects import CylinderObject
 from robosuite.models.tasks import ManipulationTask

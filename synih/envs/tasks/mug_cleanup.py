@@ -14,7 +14,6 @@ geom and the tray bottom geom).
 from __future__ import annotations
 
 import numpy as np
-
 from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
 from robosuite.models.tasks import ManipulationTask
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from robosuite.models.objects import CompositeBodyObject, CompositeObject
 from robosuite.utils.mjcf_utils import array_to_string
 

@@ -13,6 +13,8 @@ import fcntl
 import hashlib
 import json
 import os
+import socket
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -37,15 +39,39 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 @contextmanager
-def file_lock(path: Path) -> Iterator[None]:
-    """Exclusive advisory lock on ``path`` (created if missing), released on exit."""
+def file_lock(path: Path, what: str | None = None, timeout_s: float | None = None) -> Iterator[None]:
+    """Exclusive advisory lock on ``path`` (created if missing), released on exit; works across
+    processes and, on filesystems with POSIX locks, across hosts. The holder writes
+    ``<pid>@<host>`` into the file; a caller that has to wait prints once
+    ``waiting for <what>, held by <pid>@<host>``. ``timeout_s``: give up with TimeoutError."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+    with open(path, "a+") as f:
         try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            print(f"waiting for {what or path}, held by {holder}", flush=True)
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            while True:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_EX | (fcntl.LOCK_NB if deadline is not None else 0))
+                    break
+                except BlockingIOError:
+                    if time.monotonic() >= deadline:
+                        raise TimeoutError(f"{what or path}: still held by {holder} after {timeout_s:.0f} s") from None
+                    time.sleep(0.2)
+        try:
+            f.seek(0)
+            f.truncate()
+            f.write(f"{os.getpid()}@{socket.gethostname()}\n")
+            f.flush()
             yield
         finally:
+            f.seek(0)
+            f.truncate()
+            f.flush()
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
@@ -65,7 +91,7 @@ class Artifact:
     def build(self, fn: Callable[[Path], Any], force: bool = False) -> tuple[Path, bool]:
         """Run ``fn(dir)`` unless the entry is built; returns (dir, built_now). Safe under
         concurrent callers: the second waits on the lock, then finds the entry built."""
-        with file_lock(self.dir.parent / f"{self.hash}.lock"):
+        with file_lock(self.dir.parent / f"{self.hash}.lock", f"the {self.kind} model {self.hash}"):
             if self.done and not force:
                 return self.dir, False
             self.dir.mkdir(parents=True, exist_ok=True)

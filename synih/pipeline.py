@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import multiprocessing
 import os
 import time
 from pathlib import Path
@@ -63,14 +64,20 @@ def dataclass_from(cls, values: dict | DictConfig | None, where: str, **fixed):
 
 
 # --------------------------------------------------------------------------------- collect
-def stage_collect(cfg: DictConfig) -> Path:
-    """Write (or extend to) ``collect.num_demos`` successful expert demonstrations."""
-    from synih.data.collect import collect_demos
+def stage_collect(cfg: DictConfig, locked: bool = False) -> Path:
+    """Write (or extend to) ``collect.num_demos`` successful expert demonstrations, holding the
+    file's lock (``locked``: the caller holds it)."""
+    from synih.artifacts import file_lock
 
     path = demos_path(cfg)
     if cfg.task.get("env_name") is None:  # a real-robot task (conf/task/strawberry.yaml): nothing to simulate
         raise ValueError(f"task={cfg.task.name} is recorded on a real robot, stage=collect cannot simulate it: import its "
                          f"demonstrations with `python -m synih.data.import_bag BAG [BAG ...] --calib calib.yaml --out {path}`")
+    if not locked:
+        with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
+            return stage_collect(cfg, locked=True)
+    from synih.data.collect import collect_demos
+
     summary = collect_demos(
         cfg.task.env_name, path, int(cfg.collect.num_demos), image_size=int(cfg.env.image_size),
         workers=int(cfg.collect.workers), seed=int(cfg.collect.seed), horizon=int(cfg.task.horizon),
@@ -82,10 +89,15 @@ def stage_collect(cfg: DictConfig) -> Path:
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
+    """The task's demonstrations, collected first if missing. Jobs sharing ``data.root`` take
+    turns: one collects while the others wait, then find the file."""
+    from synih.artifacts import file_lock
+
     path = demos_path(cfg)
-    if not path.exists():
-        return stage_collect(cfg)
-    return path
+    if path.exists():
+        return path
+    with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
+        return path if path.exists() else stage_collect(cfg, locked=True)
 
 
 def _buffer(cfg: DictConfig):
@@ -534,12 +546,35 @@ def check_config(cfg: DictConfig) -> None:
         _setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
 
 
+def launcher_slot() -> tuple[int, int]:
+    """(this job's number, how many jobs run at once on this machine): (0, 1) for a single run or
+    a sequential sweep; under ``hydra/launcher=joblib`` the launcher's ``n_jobs`` (-1: one per
+    core), so that ``threads=null`` splits the cores between the concurrent jobs instead of
+    giving each all of them."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        hc = HydraConfig.get()
+    except ValueError:  # not under Hydra
+        return 0, 1
+    n_jobs = (hc.launcher or {}).get("n_jobs") if "joblib" in str((hc.launcher or {}).get("_target_", "")) else None
+    if n_jobs is None:
+        return 0, 1
+    n_jobs = int(n_jobs)
+    return int(hc.job.get("num") or 0), (os.cpu_count() or 1) if n_jobs < 1 else n_jobs
+
+
 # --------------------------------------------------------------------------------- entry
 def run(cfg: DictConfig) -> None:
     """Check the whole config, then run ``cfg.stage`` (see module docstring)."""
     check_config(cfg)
     torch.manual_seed(int(cfg.seed))
-    torch.set_num_threads(int(cfg.get("threads") or os.cpu_count() or 1))
+    if multiprocessing.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
+        multiprocessing.set_start_method("spawn", force=True)  # a joblib (loky) worker: our workers are plain spawns
+    slot, concurrent = launcher_slot()
+    torch.set_num_threads(int(cfg.get("threads") or max(1, (os.cpu_count() or 1) // concurrent)))
+    if cfg.device == "auto" and concurrent > 1 and torch.cuda.device_count() > 1:
+        torch.cuda.set_device(slot % torch.cuda.device_count())  # concurrent local jobs spread over the GPUs
     os.environ.setdefault("MUJOCO_GL", "egl")
     stage = cfg.stage
     if stage == "collect":

@@ -58,3 +58,48 @@ def test_atomic_json_leaves_no_temp_files(tmp_path):
     write_json_atomic(tmp_path / "r.json", {"a": 2})
     assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
     assert (tmp_path / "r.json").read_text().strip().startswith("{")
+
+
+def _hold(path, seconds):
+    from synih.artifacts import file_lock
+
+    with file_lock(path, "the test resource"):
+        time.sleep(seconds)
+
+
+def test_file_lock_names_its_holder_and_times_out(tmp_path, capsys):
+    import os
+    import socket
+
+    from synih.artifacts import file_lock
+
+    lock = tmp_path / "x.lock"
+    holder = mp.get_context("spawn").Process(target=_hold, args=(lock, 8))
+    holder.start()
+    deadline = time.time() + 60
+    while (not lock.exists() or not lock.read_text()) and time.time() < deadline:
+        time.sleep(0.05)
+    with pytest.raises(TimeoutError, match=f"still held by {holder.pid}@{socket.gethostname()}"):
+        with file_lock(lock, "the test resource", timeout_s=0.5):
+            pass
+    assert f"waiting for the test resource, held by {holder.pid}@{socket.gethostname()}" in capsys.readouterr().out
+    with file_lock(lock, "the test resource"):  # waits for the holder to finish, then holds it
+        assert lock.read_text().strip() == f"{os.getpid()}@{socket.gethostname()}"
+    holder.join()
+    assert lock.read_text() == ""  # released: no holder named
+
+
+def test_find_returns_matching_built_entries_newest_first(tmp_path):
+    from synih.artifacts import find
+
+    old = Artifact(tmp_path, "policy", {"task": "lift", "cameras": ["agentview"]})
+    new = Artifact(tmp_path, "policy", {"task": "lift", "cameras": ["agentview"], "seed": 1})
+    other = Artifact(tmp_path, "policy", {"task": "can", "cameras": ["agentview"]})
+    for a in (old, new, other):
+        a.build(lambda d: None)
+        time.sleep(0.02)
+    Artifact(tmp_path, "policy", {"task": "lift", "x": 1}).dir.mkdir(parents=True)  # never built
+    assert find(tmp_path, "policy", task="lift") == [new.dir, old.dir]
+    assert find(tmp_path, "policy", task="can", cameras=["agentview"]) == [other.dir]
+    with pytest.raises(FileNotFoundError, match="no built policy artifact"):
+        find(tmp_path, "policy", task="square")

@@ -12,17 +12,24 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _train(*overrides, cwd=ROOT):
+def _train(*overrides, cwd=ROOT, stderr=False):
     out = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", "threads=1", *overrides],
                          cwd=cwd, capture_output=True, text=True, timeout=1500)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    return out.stdout
+    return (out.stdout, out.stderr) if stderr else out.stdout
+
+
+NOISE = ("robosuite_models", "mink-based", "gymnasium is not installed", "gym is installed", "private macro file",
+         "Loading controller configuration", "OpenGL_accelerate")
 
 
 @pytest.mark.slow
 def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     data = f"data.root={tmp_path / 'data'}"
-    first = _train(data, f"hydra.run.dir={tmp_path / 'run1'}")
+    first, first_err = _train(data, f"hydra.run.dir={tmp_path / 'run1'}", stderr=True)
+    assert not [n for n in NOISE if n in first + first_err]  # a quiet start: no library announcements
+    for bar in ("eval lift av_synih", "eval lift AV-only"):  # a progress bar for each evaluation
+        assert f"{bar}: 100%" in first_err, first_err[-2000:]
     for stage in ("[collect] 3 demos", "[nvs] trained", "[policy] trained agentview+robot0_eye_in_hand fmp",
                   "[policy] trained agentview fmp"):
         assert stage in first, first
@@ -78,3 +85,24 @@ def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(tmp
     header = (sweep / "results.md").read_text().splitlines()[0]
     assert header == "| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | NVS PSNR / SSIM | NVS ms/frame |"
     assert (sweep / "results.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(tmp_path):
+    """Two smoke jobs at once on one data root (collection and models shared under locks), each
+    with the trials it gets when it runs alone on a root of its own."""
+    sweep = tmp_path / "sweep"
+    out = subprocess.run([sys.executable, "train.py", "--multirun", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+                          "profile=smoke", "logger=none", "task=lift", "views=av,av_gtih",
+                          f"data.root={tmp_path / 'shared'}", f"hydra.sweep.dir={sweep}"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=1500)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert out.stdout.count("[collect] 3 demos") == 1  # one job collected, the other waited for it
+    started = [(sweep / str(i) / ".hydra" / "config.yaml").stat().st_mtime for i in (0, 1)]
+    finished = [(sweep / str(i) / "results.json").stat().st_mtime for i in (0, 1)]
+    assert max(started) < min(finished)  # both ran at the same time
+    for i, views in enumerate(("av", "av_gtih")):
+        shared = json.loads((sweep / str(i) / "results.json").read_text())
+        _train(f"views={views}", f"data.root={tmp_path / views}", f"hydra.run.dir={tmp_path / ('alone-' + views)}")
+        alone = json.loads((tmp_path / f"alone-{views}" / "results.json").read_text())
+        assert shared["views"] == views and shared["success"] == alone["success"]

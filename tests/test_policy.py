@@ -360,6 +360,18 @@ def test_trainer_resumes_after_kill_with_identical_result(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(loaded.parameters(), resumed.ema.shadow_params))
 
 
+def test_resume_skips_a_damaged_newest_checkpoint(tmp_path, caplog):
+    cfg, batches, policy, tcfg, run = _trainer_setup(tmp_path, "run")
+    PolicyTrainer(policy, tcfg, run).fit(iter(batches))
+    newest = run / "checkpoints" / "step_00000006" / "model.safetensors"
+    newest.write_bytes(b"")  # weights lost in a crash, config.json intact
+    _, _, fresh, _, _ = _trainer_setup(tmp_path, "unused")
+    with caplog.at_level("WARNING"):
+        resumed = PolicyTrainer(fresh, tcfg, run)
+    assert resumed.step == 3  # one checkpoint interval lost, not the run
+    assert "skipping damaged checkpoint" in caplog.text and "step_00000006" in caplog.text
+
+
 def test_trainer_refuses_unfitted_policy(tmp_path):
     with pytest.raises(ValueError, match="fit_normalizers"):
         PolicyTrainer(VisuomotorPolicy(tiny_config()), TrainerConfig(num_steps=1), tmp_path)

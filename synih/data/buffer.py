@@ -141,17 +141,20 @@ def build_buffer(dataset_path, out_dir=None) -> Path:
 
 def load_buffer(dataset_path, out_dir=None, rebuild: bool = False) -> "DemoBuffer":
     """The :class:`DemoBuffer` of ``dataset_path``, (re)built if missing, stale or ``rebuild``."""
+    from synih.artifacts import file_lock
+
     out = Path(out_dir) if out_dir is not None else buffer_dir(dataset_path)
-    fp_file = out / "fingerprint.json"
-    stale = rebuild or not fp_file.exists()
-    if not stale:
-        try:
-            stale = json.loads(fp_file.read_text()) != fingerprint(dataset_path)
-        except ValueError:
-            stale = True
-    if stale:
-        build_buffer(dataset_path, out)
-    return DemoBuffer(out)
+    with file_lock(out.with_name(out.name + ".lock"), f"the buffer build of {dataset_path}"):  # one builder per root
+        fp_file = out / "fingerprint.json"
+        stale = rebuild or not fp_file.exists()
+        if not stale:
+            try:
+                stale = json.loads(fp_file.read_text()) != fingerprint(dataset_path)
+            except ValueError:
+                stale = True
+        if stale:
+            build_buffer(dataset_path, out)
+        return DemoBuffer(out)
 
 
 def episode_bounds(episode: torch.Tensor) -> torch.Tensor:

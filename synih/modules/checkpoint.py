@@ -10,6 +10,7 @@ extra_state.safetensors, the structure to extra_state.json.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 import shutil
@@ -20,6 +21,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
+
+log = logging.getLogger(__name__)
 
 MODEL_FILE, CONFIG_FILE = "model.safetensors", "config.json"
 EXTRA_TENSORS_FILE, EXTRA_JSON_FILE = "extra_state.safetensors", "extra_state.json"
@@ -66,6 +69,16 @@ def _write_json(path: Path, obj: Any) -> None:
         os.fsync(f.fileno())
 
 
+def _fsync(path: Path) -> None:
+    """Flush a written file (or a directory's entries) to disk, so a crash after the rename that
+    publishes it cannot leave an empty or partial file behind a complete-looking checkpoint."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def save_checkpoint(
     directory: str | os.PathLike,
     module: nn.Module | dict[str, torch.Tensor],
@@ -90,12 +103,15 @@ def save_checkpoint(
     tmp.mkdir()
     try:
         save_file({k: v.detach().cpu().contiguous().clone() for k, v in state.items()}, str(tmp / MODEL_FILE))
+        _fsync(tmp / MODEL_FILE)
         _write_json(tmp / CONFIG_FILE, json.loads(config_text))
         if extra_state is not None:
             tensors: dict[str, torch.Tensor] = {}
             structure = _flatten(extra_state, "extra", tensors)
             save_file(tensors, str(tmp / EXTRA_TENSORS_FILE))
+            _fsync(tmp / EXTRA_TENSORS_FILE)
             _write_json(tmp / EXTRA_JSON_FILE, structure)
+        _fsync(tmp)
         old = None
         if directory.exists():
             old = directory.with_name(f".{directory.name}.old-{tag}")
@@ -104,6 +120,7 @@ def save_checkpoint(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    _fsync(directory.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     return directory
@@ -159,3 +176,16 @@ def step_checkpoints(root: str | os.PathLike) -> list[Path]:
         return []
     return sorted((p for p in root.iterdir() if STEP_DIR_RE.match(p.name) and (p / "config.json").is_file()),
                   key=lambda p: p.name)
+
+
+def newest_readable(root: str | os.PathLike) -> tuple[Path, dict[str, torch.Tensor], dict[str, Any], dict | None] | None:
+    """(path, state_dict, config, extra_state) of the newest step checkpoint under ``root`` that
+    reads back whole, or None if there is none. A damaged newer one (a crash mid-write on a disk
+    that lost the data) is skipped with a one-line warning: resume loses one checkpoint interval."""
+    for path in reversed(step_checkpoints(root)):
+        try:
+            state, config = load_checkpoint(path)
+            return path, state, config, load_extra_state(path)
+        except ValueError as e:
+            log.warning("skipping damaged checkpoint %s: %s", path, e)
+    return None

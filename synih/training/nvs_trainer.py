@@ -35,7 +35,7 @@ from torchmetrics.functional.image import peak_signal_noise_ratio, structural_si
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
-from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint, step_checkpoints, step_dir
+from synih.modules.checkpoint import newest_readable, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.lora import prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, save_nvs
 from synih.training.policy_trainer import Logger
@@ -260,24 +260,23 @@ class NVSTrainer:
 
     def resume(self) -> bool:
         """Load the newest checkpoint in ``run_dir`` if there is one; True if resumed."""
-        found = self.checkpoints()
-        if not found:
+        found = newest_readable(self.checkpoint_root)
+        if found is None:
             return False
-        state, config = load_checkpoint(found[-1])
+        path, state, config, extra = found
         if NVSConfig.from_dict(config["nvs"]) != self.model.config or config["trainer"]["finetune"] != self.cfg.finetune:
-            raise ValueError(f"NVSTrainer.resume {found[-1]}: the checkpoint's NVS config or finetune mode differs "
+            raise ValueError(f"NVSTrainer.resume {path}: the checkpoint's NVS config or finetune mode differs "
                              "from this run's (use a new run_dir)")
         result = self.model.load_state_dict(state, strict=self.cfg.finetune == "full")
         missing_trainable = sorted(set(self.trainable) - set(state))
         if missing_trainable or getattr(result, "unexpected_keys", []):
-            raise ValueError(f"NVSTrainer.resume {found[-1]}: {len(missing_trainable)} trainable tensors missing "
+            raise ValueError(f"NVSTrainer.resume {path}: {len(missing_trainable)} trainable tensors missing "
                              f"(e.g. {missing_trainable[:2]}), unexpected {list(result.unexpected_keys)[:2]}")
-        extra = load_extra_state(found[-1])
         self.optimizer.load_state_dict(extra["optimizer"])
         self.scheduler.load_state_dict(extra["scheduler"])
         if self.ema is not None:
             if extra["ema"] is None:
-                raise ValueError(f"NVSTrainer.resume {found[-1]}: saved without EMA but use_ema=True")
+                raise ValueError(f"NVSTrainer.resume {path}: saved without EMA but use_ema=True")
             self.ema.load_state_dict(extra["ema"])
             self.ema.to(self.device)
         torch.set_rng_state(extra["rng"])

@@ -32,7 +32,7 @@ from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from tensordict import TensorDictBase
 
-from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint, step_checkpoints, step_dir
+from synih.modules.checkpoint import newest_readable, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 
 Logger = Callable[[dict[str, float], int], None]
@@ -140,19 +140,18 @@ class PolicyTrainer:
 
     def resume(self) -> bool:
         """Load the newest checkpoint in ``run_dir`` if there is one; True if resumed."""
-        found = self.checkpoints()
-        if not found:
+        found = newest_readable(self.checkpoint_root)
+        if found is None:
             return False
-        state, config = load_checkpoint(found[-1])
+        path, state, config, extra = found
         if PolicyConfig.from_dict(config["policy"]) != self.policy.config:
-            raise ValueError(f"PolicyTrainer.resume {found[-1]}: checkpoint policy config differs from the policy being trained")
-        extra = load_extra_state(found[-1])
+            raise ValueError(f"PolicyTrainer.resume {path}: checkpoint policy config differs from the policy being trained")
         self.policy.load_state_dict(state, strict=True)
         self.optimizer.load_state_dict(extra["optimizer"])
         self.scheduler.load_state_dict(extra["scheduler"])
         if self.ema is not None:
             if extra["ema"] is None:
-                raise ValueError(f"PolicyTrainer.resume {found[-1]}: saved without EMA but use_ema=True")
+                raise ValueError(f"PolicyTrainer.resume {path}: saved without EMA but use_ema=True")
             self.ema.load_state_dict(extra["ema"])
             self.ema.to(self.device)
         torch.set_rng_state(extra["rng"])

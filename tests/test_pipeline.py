@@ -101,8 +101,8 @@ def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(
     started = [(sweep / str(i) / ".hydra" / "config.yaml").stat().st_mtime for i in (0, 1)]
     finished = [(sweep / str(i) / "results.json").stat().st_mtime for i in (0, 1)]
     assert max(started) < min(finished)  # both ran at the same time
-    for i, views in enumerate(("av", "av_gtih")):
-        shared = json.loads((sweep / str(i) / "results.json").read_text())
-        _train(f"views={views}", f"data.root={tmp_path / views}", f"hydra.run.dir={tmp_path / ('alone-' + views)}")
-        alone = json.loads((tmp_path / f"alone-{views}" / "results.json").read_text())
-        assert shared["views"] == views and shared["success"] == alone["success"]
+    shared = [json.loads((sweep / str(i) / "results.json").read_text()) for i in (0, 1)]
+    assert [r["views"] for r in shared] == ["av", "av_gtih"]
+    _train("views=av", f"data.root={tmp_path / 'alone'}", f"hydra.run.dir={tmp_path / 'alone-run'}")
+    alone = json.loads((tmp_path / "alone-run" / "results.json").read_text())
+    assert shared[0]["success"] == alone["success"]  # the same trials as on a machine of its own

@@ -106,3 +106,10 @@ def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(
     _train("views=av", f"data.root={tmp_path / 'alone'}", f"hydra.run.dir={tmp_path / 'alone-run'}")
     alone = json.loads((tmp_path / "alone-run" / "results.json").read_text())
     assert shared[0]["success"] == alone["success"]  # the same trials as on a machine of its own
+    from safetensors.torch import load_file
+
+    from synih.artifacts import find
+
+    weights = [load_file(find(root / "artifacts", "policy", cameras=["agentview"])[0] / "policy" / "model.safetensors")
+               for root in (tmp_path / "shared", tmp_path / "alone")]
+    assert weights[0].keys() == weights[1].keys() and all((weights[0][k] == weights[1][k]).all() for k in weights[0])

@@ -567,6 +567,9 @@ def launcher_slot() -> tuple[int, int]:
 # --------------------------------------------------------------------------------- entry
 def run(cfg: DictConfig) -> None:
     """Check the whole config, then run ``cfg.stage`` (see module docstring)."""
+    from synih.envs.quiet import quiet_logs
+
+    quiet_logs()
     check_config(cfg)
     torch.manual_seed(int(cfg.seed))
     if multiprocessing.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):

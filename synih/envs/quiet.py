@@ -31,12 +31,20 @@ class _DropNoise(logging.Filter):
         return not str(record.getMessage()).startswith(NOISE)
 
 
+def quiet_logs() -> None:
+    """Drop :data:`NOISE` from robosuite's log and PyOpenGL's "No OpenGL_accelerate module" line
+    (logged when mujoco's EGL backend is first imported, whoever imports it first)."""
+    logger = logging.getLogger("robosuite_logs")
+    if not any(isinstance(f, _DropNoise) for f in logger.filters):
+        logger.addFilter(_DropNoise())
+    logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)
+
+
 def import_robosuite():
     """``import robosuite`` with :data:`NOISE` removed from its log and stdout; returns the module."""
+    quiet_logs()
     if "robosuite" in sys.modules:
         return sys.modules["robosuite"]
-    logging.getLogger("robosuite_logs").addFilter(_DropNoise())
-    logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)  # "No OpenGL_accelerate module"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
         import robosuite

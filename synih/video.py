@@ -115,7 +115,9 @@ class FrameRecorder(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         if not _partial(tensordict):
             rows = 1 if tensordict_reset.batch_dims == 0 else tensordict_reset.shape[0]
-            self._steps, self._live = [[] for _ in range(rows)], [True] * rows
+            # in place: the copy of this transform in MultiAction's parent env shares these lists
+            self._steps[:] = [[] for _ in range(rows)]
+            self._live[:] = [True] * rows
             self._record(tensordict_reset)
         return tensordict_reset
 

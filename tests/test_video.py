@@ -119,3 +119,16 @@ def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only
     assert video.shape == (8 + 1, 32, 96, 3)  # agent view | real in-hand | synthesized, every env step
     assert renders.count(keys.EYE_IN_HAND) == len(video)  # the 3 other trials never render it
     assert renders.count(keys.AGENTVIEW) == 4 * len(video)
+
+
+def test_every_recorded_trial_on_one_worker_has_a_frame_per_env_step(tmp_path):
+    from test_rollout import tiny_policy
+
+    from synih.envs import EnvConfig
+    from synih.rollout import evaluate_policy
+
+    cfg = EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW, keys.EYE_IN_HAND), horizon=16)
+    out = evaluate_policy(tiny_policy("av_gtih"), cfg, seeds=[0], repeats=3, max_steps=16, videos=3,
+                          video_dir=tmp_path, progress=None)
+    assert out.success.sum() == 0  # every trial runs to the step limit
+    assert [len(read_mp4(p)) for p in out.videos] == [16 + 1] * 3  # not one frame per query after the first trial

@@ -23,7 +23,7 @@ task:                 # defaults shared by every task; a task file overrides onl
     num_demos: 50     # successful expert demonstrations collected
     policy_steps: 2000  # optimizer steps of each policy
     nvs_steps: 2000   # optimizer steps of the synthesizer (fixed: the same config gives the same model)
-    max_steps: 200    # evaluation episode limit (about 1.5x the expert's longest episode)
+    max_steps: 200    # evaluation episode limit: >= 1.5x the expert's longest episode (Lift's policies take up to ~110 steps, its expert 54)
 
 data:
   root: data          # demonstrations live in ${data.root}/<task>/demos.hdf5

@@ -6,7 +6,7 @@ Without an existing ``--dataset`` it first collects ``--num-demos`` Lift demos a
 ``--image-size`` px into a temporary folder (and reports the collection time per demo).
 Prints a table: consumer, batch, ms per batch, samples/s, and the training step each batch must
 feed (``--step-ms``, default: ResNet-18 fwd+bwd at batch 64 / 84 px on 2 CPU cores, 534 ms,
-from reference/robosuite.md) so the margin is visible.
+measured on this 2-core CPU) so the margin is visible.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 10's ablation sweeps, one command each: jobs of ``train.py``, then a table and a plot.
+"""The ablation sweeps, one command each: jobs of ``train.py``, then a table and a plot.
 
     python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
 

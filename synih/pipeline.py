@@ -30,7 +30,7 @@ STAGES = ("collect", "nvs", "distill", "policy", "eval", "all")
 
 
 def demos_path(cfg: DictConfig) -> Path:
-    """``data.root/<task>/demos.hdf5`` (the contract of CONTRACTS.md)."""
+    """``data.root/<task>/demos.hdf5`` (the layout the README documents)."""
     return Path(cfg.data.root) / cfg.task.name / "demos.hdf5"
 
 
@@ -208,7 +208,7 @@ def stage_nvs(cfg: DictConfig) -> Path:
     from synih.artifacts import Artifact
     from synih.training.nvs_trainer import train_nvs
 
-    if cfg.nvs.get("frozen"):  # issue 10: the base synthesizer as it is (pretrained vs fine-tuned)
+    if cfg.nvs.get("frozen"):  # the base synthesizer as it is (pretrained vs fine-tuned)
         return frozen_nvs(cfg)
     buffer, fp = _buffer(cfg)
     art = Artifact(cfg.artifacts.root, "nvs", nvs_spec(cfg, fp))
@@ -228,7 +228,7 @@ def stage_nvs(cfg: DictConfig) -> Path:
 def frozen_nvs(cfg: DictConfig) -> Path:
     """``nvs.base`` (or ``nvs.checkpoint``) used as it is, with no training on this task: a
     ``save_nvs`` directory is returned unchanged, a ZeroNVS ``.ckpt`` is converted once into an
-    artifact that ``load_nvs`` reads. The "pretrained" arm of issue 10's pretrained-vs-fine-tuned."""
+    artifact that ``load_nvs`` reads. The "pretrained" arm of the pretrained-vs-fine-tuned ablation."""
     from synih.artifacts import Artifact
     from synih.modules.nvs import NVSConfig, save_nvs
     from synih.training.nvs_trainer import load_base_model
@@ -339,7 +339,7 @@ def stage_eval(cfg: DictConfig) -> Path:
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
         av_only = evaluate_cached(stage_policy(cfg, av_only_cameras(cfg)), env_cfg, {**kw, "progress": f"eval {cfg.task.name} AV-only"})
-    transform = with_pose_noise(cfg, transform)  # issue 10: calibration error on T_AV->IH (eval.pose_noise)
+    transform = with_pose_noise(cfg, transform)  # calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
     label = f"eval {cfg.task.name} {views}"
     if transform is None:  # no synthesis: the trials are the policy's own, kept for the next job on these seeds
@@ -445,7 +445,7 @@ class SynthesisFactory:
         return 1000.0 * sum(t.seconds for t in self.transforms) / max(frames, 1)
 
 
-# --------------------------------------------------------------------------------- calibration noise (issue 10)
+# --------------------------------------------------------------------------------- calibration noise
 def pose_noise(cfg: DictConfig) -> dict:
     """``eval.pose_noise`` as plain numbers {rot_deg, trans_mm, seed} (zeros when absent)."""
     node = cfg.eval.get("pose_noise") or {}

@@ -8,7 +8,7 @@ executor, so it runs once per policy query on the stacked observation window ([*
 obs_horizon, ...]); the frames of all envs and window slots go through the model as one batch
 (no_grad), and a frame whose inputs equal one of the previous call's is reused, not synthesized
 again (a window that overlaps the last query's, or the reset's repeated padding frames).
-``PerturbPose`` (issue 10's calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
+``PerturbPose`` (the calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
 per episode before the synthesis transform reads it.
 """
 

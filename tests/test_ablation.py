@@ -1,4 +1,4 @@
-"""Issue 10's ablation machinery: the calibration-error transform (exact sizes, per-episode
+"""The ablation machinery: the calibration-error transform (exact sizes, per-episode
 constancy, seeding, identity, specs on the real Lift env, the pipeline hook), the frozen-base
 synthesizer, every sweep's jobs composing into valid configs, and the sweep report (table, CSV,
 plots, NVS image grid) from results files written by the real results builder."""

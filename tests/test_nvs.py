@@ -57,7 +57,7 @@ def test_paper_size_forward_on_meta_device():
     with torch.device("meta"):
         model = NVSModel(NVSConfig.preset("zeronvs"))
         count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
-        # Element counts listed in shared/reference/zeronvs_state_dict.json for the released file.
+        # Element counts listed in tests/data/zeronvs_state_dict.json for the released file.
         assert count(model.unet) == 859_532_484
         assert count(model.vae) == 83_653_863
         assert count(model.image_encoder) == 303_966_208
@@ -474,7 +474,7 @@ def test_loader_converts_the_full_paper_layout_on_meta_device():
 
 
 def test_fixture_layout_equals_the_released_checkpoint_listing():
-    """The generated paper-size layout equals shared/reference/zeronvs_state_dict.json (if present)."""
+    """The generated paper-size layout equals tests/data/zeronvs_state_dict.json (if present)."""
     import json
     from pathlib import Path
 

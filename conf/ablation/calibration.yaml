@@ -1,4 +1,4 @@
-# Issue 10 / 4: how much hand-eye calibration error Syn-IH tolerates. The models are those of the
+# how much hand-eye calibration error Syn-IH tolerates. The models are those of the
 # main run (the noise only enters evaluation); rotation and translation are swept separately.
 # A sweep definition read by `python -m synih.ablate calibration`, not a config group of train.py.
 title: success vs hand-eye calibration error (T_AV->IH @ E)

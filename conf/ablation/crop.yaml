@@ -1,4 +1,4 @@
-# Issue 10 / 5: the policy's random-crop ratio under the three view configs.
+# the policy's random-crop ratio under the three view configs.
 # A sweep definition read by `python -m synih.ablate crop`, not a config group of train.py.
 title: policy random-crop ratio
 views: [av, av_gtih, av_synih]

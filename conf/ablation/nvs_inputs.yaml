@@ -1,4 +1,4 @@
-# Issue 10 / 3: what the synthesizer uses: the agent view blanked (pose only) or the pose zeroed
+# what the synthesizer uses: the agent view blanked (pose only) or the pose zeroed
 # (image only), in training and sampling (NVSConfig.condition).
 # A sweep definition read by `python -m synih.ablate nvs_inputs`, not a config group of train.py.
 title: synthesizer inputs (full / pose only / image only)

@@ -1,4 +1,4 @@
-# Issue 10 / 2: does a generative synthesizer matter, or does a one-pass regressor suffice?
+# does a generative synthesizer matter, or does a one-pass regressor suffice?
 # A sweep definition read by `python -m synih.ablate nvs_objective`, not a config group of train.py.
 title: synthesizer objective (diffusion vs regression)
 views: [av_synih]

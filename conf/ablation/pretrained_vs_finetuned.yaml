@@ -1,4 +1,4 @@
-# Issue 10 / 1: a base synthesizer trained on another task (the CPU stand-in for pretrained
+# a base synthesizer trained on another task (the CPU stand-in for pretrained
 # ZeroNVS), used as it is and LoRA-fine-tuned (rank 16 on the small UNet) on the target task,
 # next to the target-only model. `base` is trained first (stage=nvs with these overrides); its
 # model directory replaces <base>. Paper scale, no base job (your overrides come last and win):

@@ -1,4 +1,4 @@
-# Deterministic baseline synthesizer (issue 10): the same network and conditioning as nvs=small
+# Deterministic baseline synthesizer: the same network and conditioning as nvs=small
 # (agent-view image in c_concat + the CLIP-style token from image embedding and pose), trained with
 # an L1 loss to output the in-hand image in one pass — no noise, no sampler, no guidance.
 name: regression

@@ -1,6 +1,6 @@
 """Headless MuJoCo rendering for robosuite: GL backend choice, context hygiene, cheap render.
 
-Why this module exists (see reference/robosuite.md):
+Why this module exists:
 - robosuite reads ``MUJOCO_GL`` when it is first imported, so the backend must be chosen before
   that: :func:`configure_gl_backend` runs when ``synih.envs`` is imported.
 - robosuite never makes a sim's GL context current before rendering or freeing it. With several

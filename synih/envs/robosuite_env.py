@@ -50,7 +50,7 @@ from robosuite.environments.base import REGISTERED_ENVS  # noqa: E402
 from robosuite.utils import camera_utils  # noqa: E402
 
 ROBOSUITE_TASKS = ("Lift", "PickPlaceCan", "NutAssemblySquare", "Stack")
-# Our own tasks (issue 4): robosuite registers an env class when its module is imported.
+# Our own tasks (Coffee, Mug Cleanup): robosuite registers an env class when its module is imported.
 SYNIH_TASK_MODULES = {"Coffee": "synih.envs.tasks.coffee", "MugCleanup": "synih.envs.tasks.mug_cleanup"}
 TASKS = ROBOSUITE_TASKS + tuple(SYNIH_TASK_MODULES)
 

@@ -1,6 +1,6 @@
 """Convert the original ZeroNVS Lightning checkpoint (``zeronvs.ckpt``) into our NVSModel parts.
 
-Layout of ``ckpt["state_dict"]`` (see shared/reference/zeronvs_state_dict.json):
+Layout of ``ckpt["state_dict"]`` (tests/data/zeronvs_state_dict.json lists every name and shape):
   model.diffusion_model.*   ldm UNetModel           -> UNet2DConditionModel (diffusers' converter)
   model_ema.*               EMA UNet, dots removed   (preferred for inference)
   first_stage_model.*       ldm AutoencoderKL        -> diffusers AutoencoderKL (diffusers' converter)

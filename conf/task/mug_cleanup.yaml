@@ -2,3 +2,7 @@ name: mug_cleanup
 env_name: MugCleanup
 horizon: 500
 pred_horizon: 32
+cpu:
+  num_demos: 100      # expert episodes: 222-300 steps (median 278; first 3 measured)
+  policy_steps: 6000  # 3x Lift's: open the drawer, put the mug in, close it
+  max_steps: 450      # 1.5x the longest expert episode

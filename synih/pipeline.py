@@ -338,10 +338,11 @@ def stage_eval(cfg: DictConfig) -> Path:
         nvs_dir = synthesizer_dir(cfg)
         nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
         transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
-        av_only = evaluate_cached(stage_policy(cfg, av_only_cameras(cfg)), env_cfg, {**kw, "progress": f"eval {cfg.task.name} AV-only"})
+        av_only = evaluate_cached(stage_policy(cfg, av_only_cameras(cfg)), env_cfg,
+                                  {**kw, "progress": f"{sweep_position()}eval {cfg.task.name} AV-only"})
     transform = with_pose_noise(cfg, transform)  # calibration error on T_AV->IH (eval.pose_noise)
     t0 = time.time()
-    label = f"eval {cfg.task.name} {views}"
+    label = f"{sweep_position()}eval {cfg.task.name} {views}"
     if transform is None:  # no synthesis: the trials are the policy's own, kept for the next job on these seeds
         direct = evaluate_cached(policy_dir, env_cfg, {**kw, "progress": label}, videos=int(cfg.eval.videos),
                                  video_dir=run_dir() / "videos")
@@ -562,6 +563,30 @@ def launcher_slot() -> tuple[int, int]:
         return 0, 1
     n_jobs = int(n_jobs)
     return int(hc.job.get("num") or 0), (os.cpu_count() or 1) if n_jobs < 1 else n_jobs
+
+
+def sweep_position() -> str:
+    """``"job k/n "`` inside a Hydra multirun (n: the product of the sweep's value lists, read from
+    the sweep's own ``multirun.yaml``), ``""`` elsewhere: the prefix of the progress bars."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+        from hydra.types import RunMode
+
+        hc = HydraConfig.get()
+    except ValueError:  # not under Hydra
+        return ""
+    if hc.mode != RunMode.MULTIRUN:
+        return ""
+    k = int(hc.job.get("num") or 0) + 1
+    try:
+        args = list(OmegaConf.load(Path(hc.sweep.dir) / "multirun.yaml").hydra.overrides.task)
+        n = 1
+        for o in OverridesParser.create().parse_overrides(args):
+            n *= len(list(o.sweep_string_iterator())) if o.is_sweep_override() else 1
+    except (OSError, AttributeError, ValueError):  # a sweep file we cannot read: the number alone
+        return f"job {k} "
+    return f"job {k}/{n} "
 
 
 # --------------------------------------------------------------------------------- entry

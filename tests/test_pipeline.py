@@ -73,6 +73,7 @@ def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(tmp
     log = out.stdout
     assert log.count("[collect] 3 demos") == 1 and log.count("[nvs] trained") == 1, log
     assert log.count("[policy] trained") == 2, log  # av, then the dual view shared by av_gtih and av_synih
+    assert "job 1/3 eval lift av" in out.stderr and "job 3/3 eval lift av_synih" in out.stderr  # the sweep's position
     runs = {r["views"]: r for r in (json.loads(p.read_text()) for p in sorted(sweep.glob("*/results.json")))}
     assert set(runs) == {"av", "av_gtih", "av_synih"}
     assert len({tuple(r["seeds"]) for r in runs.values()}) == 1

@@ -36,9 +36,16 @@ displacement / ``pos_scale`` + gripper opening in [-1, 1]; the dataset's own ``a
 robot's units and not used). The gripper opening is read from ``gripper_names`` (1 or 2 entries of
 ``gripper_key``; zeros when not given).
 
+A dataset that already carries its camera poses (one written by :mod:`synih.data.export_lerobot`)
+is read with ``camera_features``: per-frame extrinsics / intrinsics from the features
+``camera.<camera>.extrinsics|intrinsics`` (``<camera>``: the video key after
+``observation.images.``), no calibration file, and with ``action_key`` the dataset's own actions
+(and ``next.reward`` / ``next.done`` where present) instead of derived ones.
+
 CLI: ``python -m synih.data.import_lerobot ROOT --out demos.hdf5 --calibration calib.yaml
 --av-key observation.images.front --ih-key observation.images.wrist --pose-key observation.state
---pose-names x y z qx qy qz qw`` (or ``--mjcf robot.xml --joint-key observation.state --body gripper``).
+--pose-names x y z qx qy qz qw`` (or ``--mjcf robot.xml --joint-key observation.state --body gripper``);
+a synih export: ``--camera-features --action-key action`` instead of ``--calibration``.
 """
 
 from __future__ import annotations
@@ -53,11 +60,12 @@ import numpy as np
 
 from synih.data import schema
 from synih.data.calibration import Calibration, intrinsics_from_value, load_calibration, load_intrinsics
-from synih.data.hdf5 import DemoWriter
+from synih.data.export_lerobot import camera_key
+from synih.data.hdf5 import DemoWriter, Episode
 from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
 from synih.data.import_bag import resize_image, scale_intrinsics
 from synih.data.validate import validate_dataset
-from synih.geometry import make_se3, quat_xyzw_to_matrix
+from synih.geometry import make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
 QUAT_ORDERS = ("xyzw", "wxyz")
@@ -120,6 +128,8 @@ class LeRobotImportConfig:
     gripper_names: tuple[str, ...] = ()
     episodes: tuple[int, ...] = ()
     env_name: str = "real_robot"
+    camera_features: bool = False
+    action_key: str | None = None
 
     def __post_init__(self):
         check_import_settings(self.size, self.tolerance_ms, self.pos_scale)
@@ -353,13 +363,44 @@ def _intrinsics(cam: str, key: str, info: dict, calib_K: dict, video_hw, size, r
     return scale_intrinsics(K, tuple(hw or video_hw), size)
 
 
+def camera_name(video_key: str) -> str:
+    """``observation.images.agentview`` -> ``agentview``: the name of its ``camera.*`` pose features."""
+    return video_key.removeprefix("observation.images.")
+
+
+def recorded_episode(rows: dict, idx: np.ndarray, images: dict, T_w_g: np.ndarray, qpos: np.ndarray, cfg,
+                     video_hw: dict, attrs: dict) -> Episode:
+    """An :class:`Episode` of the kept frames ``idx`` whose camera poses (and, with ``action_key``,
+    actions) are features of the dataset: no calibration chain, nothing derived but what is missing."""
+    obs = {"obs/agentview_image": images["av"], "obs/robot0_eye_in_hand_image": images["ih"],
+           "obs/robot0_eef_pos": T_w_g[:, :3, 3], "obs/robot0_eef_quat": matrix_to_quat_xyzw(T_w_g[:, :3, :3]),
+           "obs/robot0_gripper_qpos": qpos}
+    for cam, key, name in (("av", cfg.av_key, "agentview"), ("ih", cfg.ih_key, "robot0_eye_in_hand")):
+        c = camera_name(key)
+        obs[f"obs/{name}_extrinsic"] = rows[camera_key(c, "extrinsics")][idx].reshape(-1, 4, 4)
+        K = rows[camera_key(c, "intrinsics")][idx].reshape(-1, 3, 3)
+        obs[f"obs/{name}_intrinsic"] = np.stack([scale_intrinsics(k, video_hw[cam], cfg.size) for k in K])
+    n = len(idx)
+    if cfg.action_key:
+        actions = rows[cfg.action_key][idx]
+    else:
+        pos = T_w_g[:, :3, 3]
+        actions = np.concatenate([np.concatenate([np.diff(pos, axis=0), np.zeros((1, 3))]) / cfg.pos_scale,
+                                  np.zeros((n, 1))], -1)
+    rewards = rows["next.reward"][idx, 0] if "next.reward" in rows else np.eye(n)[-1]
+    dones = rows["next.done"][idx, 0].astype(np.int64) if "next.done" in rows else np.eye(n, dtype=np.int64)[-1]
+    return Episode(actions=actions, states=np.concatenate([obs["obs/robot0_eef_pos"], obs["obs/robot0_eef_quat"]], -1),
+                   rewards=rewards, dones=dones, obs=obs, model_file="", attrs=attrs)
+
+
 def _gripper_qpos(values: np.ndarray) -> np.ndarray:
     return np.stack([values[:, 0], -values[:, 0]], -1) if values.shape[1] == 1 else values
 
 
 def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.ndarray, K: dict, calib: Calibration,
-                  cfg: LeRobotImportConfig, T_w_av: np.ndarray | None, source: str):
-    """Calibrated :class:`Episode` from one episode's parquet rows and matched video frames.
+                  cfg: LeRobotImportConfig, T_w_av: np.ndarray | None, source: str, video_hw: dict | None = None):
+    """:class:`Episode` from one episode's parquet rows and matched video frames: calibrated, or with
+    ``cfg.camera_features`` from the rows' camera poses (``video_hw``: {"av"|"ih": (H, W)}).
 
     ``frames``: {"av"|"ih": (images [T], |dt| [T])}. Returns (episode, report, T_w_av)."""
     tol = cfg.tolerance_ms / 1000.0
@@ -375,6 +416,9 @@ def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.
                          " raise --tolerance-ms)")
     attrs = {"source_lerobot_episode": int(rows["episode_index"][0, 0]), "frame_index": rows["frame_index"][idx],
              "timestamp": rows["timestamp"][idx], "dropped_frames": report["dropped"]}
+    if cfg.camera_features:
+        images = {cam: np.stack([frames[cam][0][i] for i in idx]) for cam in ("av", "ih")}
+        return recorded_episode(rows, idx, images, T_w_g_all[idx], qpos_all[idx], cfg, video_hw, attrs), report, None
     ep, T_w_av = real_episode(np.stack([frames["av"][0][i] for i in idx]), np.stack([frames["ih"][0][i] for i in idx]),
                               T_w_g_all[idx], qpos_all[idx], K["av"], K["ih"], calib, T_w_av, cfg.pos_scale, source,
                               [int(rows["frame_index"][i]) for i in idx], attrs)
@@ -449,9 +493,14 @@ def _gripper_source(info: dict, root: Path, cfg: LeRobotImportConfig):
 
 def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: bool = False) -> list[dict]:
     """Import the episodes of the LeRobot v3 dataset at ``root`` into ``out`` (written atomically
-    with :class:`DemoWriter`, then checked by :func:`validate_dataset`). ``calibration``: path of the calibration file (T_gripper_ih, T_av_ih_t0, and
-    optionally K_av / K_ih). Returns one report per episode (frames, kept, dropped, dropped_by_camera, demo)."""
-    root, calibration = Path(root), Path(calibration)
+    with :class:`DemoWriter`, then checked by :func:`validate_dataset`). ``calibration``: path of the
+    calibration file (T_gripper_ih, T_av_ih_t0, and optionally K_av / K_ih); None with
+    ``cfg.camera_features``. Returns one report per episode (frames, kept, dropped, dropped_by_camera, demo)."""
+    root = Path(root)
+    if (calibration is None) != cfg.camera_features:
+        raise ValueError("give either --calibration (poses from the hand-eye calibration) or --camera-features"
+                         " (poses stored in the dataset), not both or neither")
+    calibration = Path(calibration) if calibration is not None else None
     info = read_info(root)
     for cam, key, flag in (("av", cfg.av_key, "--av-key"), ("ih", cfg.ih_key, "--ih-key")):
         dtype = feature(info, key, flag, root).get("dtype")
@@ -459,8 +508,17 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
             videos = sorted(k for k, f in info["features"].items() if f.get("dtype") == "video")
             raise ValueError(f"{flag} {key!r}: dtype {dtype!r}, expected a 'video' feature; the dataset's videos"
                              f" are {videos}")
-    calib = load_calibration(calibration)
-    calib_K = load_intrinsics(calibration)
+    calib = load_calibration(calibration) if calibration is not None else None
+    calib_K = load_intrinsics(calibration) if calibration is not None else {}
+    extra = []
+    if cfg.camera_features:
+        extra = [camera_key(camera_name(k), w) for k in (cfg.av_key, cfg.ih_key) for w in ("extrinsics", "intrinsics")]
+        for k in extra:
+            feature(info, k, "--camera-features", root)
+        extra += [k for k in ("next.reward", "next.done") if k in info["features"]]
+    if cfg.action_key:
+        feature(info, cfg.action_key, "--action-key", root)
+        extra.append(cfg.action_key)
     pose_key, pose_idx, fk = _gripper_source(info, root, cfg)
     grip_key = cfg.gripper_key or pose_key
     feature(info, grip_key, "--gripper-key", root)
@@ -473,12 +531,13 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
             raise ValueError(f"--episodes: episode {missing[0]} not in {root} (it has {len(have)} episodes,"
                              f" {have[0]}..{have[-1]})")
         episodes = [r for r in episodes if int(r["episode_index"]) in cfg.episodes]
-    reader = _Reader(root, info, ("index", "episode_index", "frame_index", "timestamp", pose_key, grip_key))
+    reader = _Reader(root, info, ("index", "episode_index", "frame_index", "timestamp", pose_key, grip_key, *extra))
     tol = cfg.tolerance_ms / 1000.0
     env_kwargs = {"source": SOURCE, "root": str(root), "codebase_version": info["codebase_version"],
                   "robot_type": info.get("robot_type"), "fps": info["fps"], "av_key": cfg.av_key, "ih_key": cfg.ih_key,
                   "episodes": [int(r["episode_index"]) for r in episodes], "tolerance_ms": cfg.tolerance_ms,
                   "image_size": list(cfg.size), "pos_scale": cfg.pos_scale,
+                  "camera_features": cfg.camera_features, "action_key": cfg.action_key,
                   "gripper_pose": {"pose_key": cfg.pose.key, "quat_order": cfg.pose.quat_order} if cfg.pose else
                   {"mjcf": str(cfg.fk.mjcf), "joint_key": cfg.fk.joint_key, "body": cfg.fk.body, "units": cfg.fk.units}}
     reports, T_w_av = [], None
@@ -490,13 +549,14 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
             pose = rows[pose_key][:, pose_idx]
             T_w_g = fk(pose) if fk is not None else pose_matrices(pose, cfg.pose.quat_order, f"{source}: {pose_key}")
             qpos = _gripper_qpos(rows[grip_key][:, grip_idx]) if grip_idx is not None else np.zeros((len(pose), 2))
-            frames, K = {}, {}
+            frames, K, video_hw = {}, {}, {}
             for cam, key in (("av", cfg.av_key), ("ih", cfg.ih_key)):
                 video, start = reader.video(key, ep)
-                imgs, dt, hw = frames_at(video, start + rows["timestamp"], tol, cfg.size)
+                imgs, dt, video_hw[cam] = frames_at(video, start + rows["timestamp"], tol, cfg.size)
                 frames[cam] = (imgs, dt)
-                K[cam] = _intrinsics(cam, key, info, calib_K, hw, cfg.size, root, calibration)
-            demo, report, T_w_av = build_episode(rows, frames, T_w_g, qpos, K, calib, cfg, T_w_av, source)
+                if not cfg.camera_features:
+                    K[cam] = _intrinsics(cam, key, info, calib_K, video_hw[cam], cfg.size, root, calibration)
+            demo, report, T_w_av = build_episode(rows, frames, T_w_g, qpos, K, calib, cfg, T_w_av, source, video_hw)
             report["episode"] = e
             report["demo"] = writer.add(demo)
             reports.append(report)
@@ -509,8 +569,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m synih.data.import_lerobot", description=__doc__.split("\n")[0])
     p.add_argument("root", type=Path, help="LeRobot v3 dataset root (holds meta/, data/, videos/)")
     p.add_argument("--out", required=True, type=Path, help="demonstration file to write")
-    p.add_argument("--calibration", "--calib", required=True, type=Path,
+    p.add_argument("--calibration", "--calib", type=Path,
                    help="YAML/JSON with T_gripper_ih, T_av_ih_t0 (and optionally K_av, K_ih)")
+    p.add_argument("--camera-features", action="store_true",
+                   help="camera poses from the dataset's camera.<camera>.extrinsics/intrinsics (a synih export)")
+    p.add_argument("--action-key", help="take actions from this feature (default: derived from the gripper poses)")
     p.add_argument("--av-key", required=True, help="agent-view camera feature, e.g. observation.images.front")
     p.add_argument("--ih-key", required=True, help="in-hand camera feature, e.g. observation.images.wrist")
     p.add_argument("--pose-key", help="feature with the gripper pose (x y z + quaternion)")
@@ -543,7 +606,8 @@ def main(argv=None) -> int:
                 raise ValueError(f"forward kinematics needs --mjcf, --joint-key and --body; missing {' '.join(missing)}")
             fk = FKSource(a.mjcf, a.joint_key, a.body, tuple(a.joint_names), tuple(a.mjcf_joints), a.joint_units)
         cfg = LeRobotImportConfig(a.av_key, a.ih_key, pose, fk, tuple(a.size), a.tolerance_ms, a.pos_scale,
-                                  a.gripper_key, tuple(a.gripper_names), tuple(a.episodes), a.env_name)
+                                  a.gripper_key, tuple(a.gripper_names), tuple(a.episodes), a.env_name,
+                                  a.camera_features, a.action_key)
         reports = import_lerobot(a.root, a.calibration, a.out, cfg, extend=a.extend)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -94,10 +94,27 @@ def ensure_demos(cfg: DictConfig) -> Path:
     from synih.artifacts import file_lock
 
     path = demos_path(cfg)
-    if path.exists():
-        return path
-    with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
-        return path if path.exists() else stage_collect(cfg, locked=True)
+    if not path.exists():
+        with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
+            if not path.exists():
+                return stage_collect(cfg, locked=True)
+    check_demos_task(cfg, path)
+    return path
+
+
+def check_demos_task(cfg: DictConfig, path: Path) -> None:
+    """Refuse a demonstration file of another env than the task's (e.g. Lift demos under
+    ``data.root/can``): a policy trained on it would be evaluated on the wrong task."""
+    from synih.data.validate import open_h5, read_env_args
+
+    want = cfg.task.get("env_name")
+    if want is None:  # a real-robot task: its file names the recording, not a simulator env
+        return
+    with open_h5(path) as f:
+        have = read_env_args(f, path)["env_name"]
+    if have != want:
+        raise ValueError(f"{path}: holds {have} demonstrations (data.attrs['env_args'].env_name), but task="
+                         f"{cfg.task.name} runs {want}; move the file away or point data.root elsewhere")
 
 
 def _buffer(cfg: DictConfig):

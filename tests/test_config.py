@@ -95,3 +95,20 @@ def test_cli_prints_a_fixable_mistake_as_one_line_before_any_work(override, tmp_
     assert "Traceback" not in out.stderr + out.stdout and "Error executing job" not in out.stderr
     assert out.stderr.strip().splitlines()[-1].startswith(f"error: config {override.split('=')[0]}=")
     assert list(tmp_path.iterdir()) == [tmp_path / "run"]  # nothing collected or trained
+
+
+def test_cli_refuses_demonstrations_of_another_task(tmp_path):
+    """Lift demos under data.root/can: one line naming the file and both envs; nothing written."""
+    from synih.data.collect import collect_demos
+
+    demos = tmp_path / "can" / "demos.hdf5"
+    collect_demos("Lift", demos, num_demos=1, image_size=32, workers=0, horizon=80, progress=False)
+    before = demos.read_bytes()
+    out = subprocess.run([sys.executable, "train.py", "task=can", "profile=smoke", "stage=policy", "logger=none",
+                          f"data.root={tmp_path}", f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 2 and "Traceback" not in out.stderr + out.stdout
+    last = out.stderr.strip().splitlines()[-1]
+    assert last == (f"error: {demos}: holds Lift demonstrations (data.attrs['env_args'].env_name), but task=can runs"
+                    " PickPlaceCan; move the file away or point data.root elsewhere")
+    assert demos.read_bytes() == before and sorted(p.name for p in (tmp_path / "can").iterdir()) == ["demos.hdf5"]

@@ -194,6 +194,7 @@ def _replace(f, path, value):
 
 
 def _one_line_error(path, *needles):
+    before = Path(path).read_bytes() if Path(path).exists() else None
     with pytest.raises(DatasetError) as e:
         validate_dataset(path)
     msg = str(e.value)
@@ -202,6 +203,7 @@ def _one_line_error(path, *needles):
         assert s in msg, msg
     with pytest.raises(DatasetError):  # opening gives the same error
         open_dataset(path)
+    assert (Path(path).read_bytes() if Path(path).exists() else None) == before  # reading changed nothing
     return msg
 
 
@@ -258,6 +260,18 @@ def test_validation_wrong_image_dtype(demos, tmp_path):
         _replace(f, "data/demo_0/obs/agentview_image", f["data/demo_0/obs/agentview_image"][()].astype(np.float32))
 
     _one_line_error(_corrupt(demos, tmp_path, edit), "demo_0/obs/agentview_image", "uint8")
+
+
+def test_validation_overlapping_splits(demos, tmp_path):
+    def edit(f):
+        _replace(f, "mask/valid", np.array([b"demo_0"] + [n for n in f["mask/valid"][()]]))
+
+    _one_line_error(_corrupt(demos, tmp_path, edit), "mask/", "demo_0 is also in mask/", "disjoint")
+
+
+def test_validation_demo_names_map_to_unique_episodes(demos, tmp_path):
+    _one_line_error(_corrupt(demos, tmp_path, lambda f: f.copy("data/demo_1", "data/demo_01")),
+                    "same demo number as", "unique demo_N")
 
 
 def test_validation_truncated_and_non_hdf5_files(demos, tmp_path):

@@ -113,7 +113,7 @@ def stamps():
 
 def write_calib(path, T_av_ih_t0):
     q = matrix_to_quat(T_G_IH[:3, :3])
-    path.write_text(json.dumps({"T_gripper_ih": {"position": T_G_IH[:3, 3].tolist(), "quaternion": q.tolist()},
+    path.write_text(json.dumps({"T_gripper_ih": {"position": T_G_IH[:3, 3].tolist(), "quaternion_xyzw": q.tolist()},
                                 "T_av_ih_t0": T_av_ih_t0.tolist()}))
     return path
 
@@ -174,7 +174,8 @@ def test_tight_tolerance_drops_everything_with_clear_error(tmp_path, stamps):
         import_bags([tmp_path / "bag"], calib, tmp_path / "out.hdf5", ImportConfig(Topics(pose="/nope"), size=SIZE))
 
 
-GOOD = {"T_gripper_ih": {"position": [0, 0.05, 0.02], "quaternion": [0, 0, 0, 1]}, "T_av_ih_t0": np.eye(4).tolist()}
+GOOD = {"T_gripper_ih": {"position": [0, 0.05, 0.02], "quaternion_xyzw": [0, 0, 0, 1]}, "T_av_ih_t0": np.eye(4).tolist()}
+Q90Z = [0, 0, np.sqrt(0.5), np.sqrt(0.5)]  # 90 deg about z, x y z w
 
 
 @pytest.mark.parametrize("suffix", [".json", ".yaml"])
@@ -188,18 +189,34 @@ def test_load_calibration_formats(tmp_path, suffix):
     np.testing.assert_allclose(c.T_av_ih_t0, np.eye(4))
 
 
+def test_quaternion_orders_name_the_same_rotation(tmp_path):
+    a, b = tmp_path / "xyzw.json", tmp_path / "wxyz.json"
+    a.write_text(json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion_xyzw": Q90Z}}))
+    b.write_text(json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion_wxyz": Q90Z[3:] + Q90Z[:3]}}))
+    Ra, Rb = (load_calibration(p).T_gripper_ih[:3, :3] for p in (a, b))
+    np.testing.assert_allclose(Ra, Rb, atol=1e-12)
+    np.testing.assert_allclose(Ra @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
 @pytest.mark.parametrize("content, match", [
     ("{not json", "file: not valid JSON"),
     (json.dumps({"T_gripper_ih": GOOD["T_gripper_ih"]}), "T_av_ih_t0: missing"),
     (json.dumps({**GOOD, "T_av_ih_t0": (2 * np.eye(4)).tolist()}), "rotation is not orthonormal"),
     (json.dumps({**GOOD, "T_av_ih_t0": np.eye(3).tolist()}), "T_av_ih_t0: expected a 4x4 matrix"),
-    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0], "quaternion": [0, 0, 0, 1]}}),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0], "quaternion_xyzw": [0, 0, 0, 1]}}),
      "T_gripper_ih.position: expected 3 numbers"),
-    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion": [0, 0, 1]}}),
-     "T_gripper_ih.quaternion: expected 4 numbers"),
-    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion": [0, 0, 0, 2]}}),
-     "T_gripper_ih.quaternion: norm 2.0000"),
-    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0]}}), "T_gripper_ih: missing 'quaternion'"),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion_xyzw": [0, 0, 1]}}),
+     "T_gripper_ih.quaternion_xyzw: expected 4 numbers"),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion_wxyz": [2, 0, 0, 0]}}),
+     "T_gripper_ih.quaternion_wxyz: norm 2.0000"),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0]}}), "T_gripper_ih: expected exactly one of"),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 0, 0], "quaternion": [0, 0, 0, 1]}}),
+     "T_gripper_ih.quaternion: order not stated"),
+    (json.dumps({**GOOD, "T_gripper_ih": {"position": [0, 50, 20], "quaternion_xyzw": [0, 0, 0, 1]}}),
+     "T_gripper_ih: translation of 53.9 m; expected metres"),
+    ('{"T_gripper_ih": {"position": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 1]}, "T_av_ih_t0": '
+     + json.dumps(np.eye(4).tolist()) + ', "T_av_ih_t0": ' + json.dumps(np.eye(4).tolist()) + '}',
+     "duplicate key 'T_av_ih_t0'"),
 ])
 def test_bad_calibration_one_line_error(tmp_path, content, match):
     p = tmp_path / "calib.json"
@@ -207,6 +224,16 @@ def test_bad_calibration_one_line_error(tmp_path, content, match):
     with pytest.raises(ValueError, match=match) as e:
         load_calibration(p)
     assert str(p) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_duplicate_yaml_key_is_refused(tmp_path):
+    p = tmp_path / "calib.yaml"
+    p.write_text("T_gripper_ih: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"
+                 "T_av_ih_t0: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n"
+                 "T_gripper_ih: [[1,0,0,0.1],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n")
+    with pytest.raises(ValueError, match="duplicate key 'T_gripper_ih'") as e:
+        load_calibration(p)
+    assert "\n" not in str(e.value)
 
 
 def test_missing_calibration_file(tmp_path):

@@ -193,7 +193,7 @@ def write_dataset(root):
 def write_calib(path, K_av=True):
     from scipy.spatial.transform import Rotation
 
-    c = {"T_gripper_ih": {"position": T_G_IH[:3, 3].tolist(), "quaternion": Rotation.from_matrix(T_G_IH[:3, :3]).as_quat().tolist()},
+    c = {"T_gripper_ih": {"position": T_G_IH[:3, 3].tolist(), "quaternion_xyzw": Rotation.from_matrix(T_G_IH[:3, :3]).as_quat().tolist()},
          "T_av_ih_t0": expected_T_av_ih(0).tolist()}
     if K_av:
         c["K_av"] = K_AV_CALIB

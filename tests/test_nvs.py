@@ -52,6 +52,33 @@ def test_small_forward_shapes(latent):
     assert model.sample(av, T, fovy, num_steps=2, sampler="dpm", out_hw=(24, 20)).shape == (2, 3, 24, 20)
 
 
+def _nan_pose(T, fovy):
+    T = T.clone()
+    T[1, 0, 3] = float("nan")
+    return T, fovy
+
+
+BAD_POSES = [  # (edit of T_av_ih / fovy, the message)
+    (_nan_pose, "T_av_ih: row 1 has NaN/inf entries"),
+    (lambda T, f: (T, torch.full_like(f, float("inf"))), "fovy: inf: expected a vertical field of view in radians"),
+    (lambda T, f: (T, torch.full_like(f, 45.0)), "fovy: 45.0: expected a vertical field of view in radians, in (0, pi)"
+     " (degrees?"),
+    (lambda T, f: (T, torch.zeros_like(f)), "fovy: 0.0: expected"),
+    (lambda T, f: (T[:, :3], f), "T_av_ih: expected float [2, 4, 4]"),
+]
+
+
+@pytest.mark.parametrize("edit,message", BAD_POSES, ids=["nan_pose", "inf_fovy", "fovy_degrees", "zero_fovy", "shape"])
+def test_bad_pose_or_fovy_is_refused_before_synthesis(edit, message):
+    """NaN/inf would otherwise pass the pose encoding as finite numbers and give a plausible image."""
+    model = _tiny().eval()
+    av, _, T, fovy = _batch()
+    T, fovy = edit(T, fovy)
+    with pytest.raises(ValueError) as e:
+        model.encode_condition(av, T, fovy)
+    assert str(e.value).startswith(message) and "\n" not in str(e.value)
+
+
 def test_paper_size_forward_on_meta_device():
     """zeronvs preset: the tensor counts of the released checkpoint and the 256 px / 32x32x4 shapes."""
     with torch.device("meta"):

@@ -5,7 +5,10 @@ The calibration file (YAML or JSON, chosen by suffix; ``.yml``/``.yaml`` or ``.j
     T_gripper_ih:  hand-eye calibration, the in-hand (wrist) camera in the gripper frame
     T_av_ih_t0:    the in-hand camera in the agent-view camera frame at the first imported frame
 
-each either as a 4x4 matrix (list of 4 rows) or as ``{position: [x, y, z], quaternion: [x, y, z, w]}``.
+each either as a 4x4 matrix (list of 4 rows) or as ``{position: [x, y, z], quaternion_xyzw: [x, y, z, w]}``
+(``quaternion_wxyz: [w, x, y, z]`` for MuJoCo/Eigen order: the order is always named, since both
+are common and either reads as a valid rotation). Positions are metres: a translation over
+:data:`MAX_TRANSLATION_M` is refused (millimetres, most likely), as is a key given twice.
 Optionally ``K_av`` / ``K_ih``: camera intrinsics, a 3x3 matrix or ``{fx, fy, cx, cy[, size: [H, W]]}``
 (used by :mod:`synih.data.import_lerobot` when the dataset has none).
 Camera frames use OpenCV axes (x right, y down, z forward), like every pose in our files.
@@ -26,6 +29,8 @@ from synih.geometry import check_se3, invert_se3, make_se3, quat_xyzw_to_matrix
 CALIB_KEYS = ("T_gripper_ih", "T_av_ih_t0")
 INTRINSICS_KEYS = ("K_av", "K_ih")  # optional: camera intrinsics (LeRobot imports)
 QUAT_NORM_TOL = 1e-3
+QUAT_KEYS = {"quaternion_xyzw": [0, 1, 2, 3], "quaternion_wxyz": [1, 2, 3, 0]}  # -> x, y, z, w
+MAX_TRANSLATION_M = 5.0  # a wrist camera or an agent-view camera further than this: not metres
 
 
 @dataclass(frozen=True)
@@ -57,16 +62,20 @@ def _numbers(value, path, key: str, n: int) -> np.ndarray:
 
 
 def transform_from_value(value, path, key: str) -> np.ndarray:
-    """A 4x4 matrix or ``{position [3], quaternion xyzw [4]}`` -> validated float64 [4, 4]."""
+    """A 4x4 matrix or ``{position [3], quaternion_xyzw | quaternion_wxyz [4]}`` -> validated float64 [4, 4]."""
     if isinstance(value, dict):
-        missing = [k for k in ("position", "quaternion") if k not in value]
-        if missing:
-            raise _err(path, key, f"missing {missing[0]!r} (expected a 4x4 matrix or position [3] + quaternion xyzw [4])")
+        if "quaternion" in value:
+            raise _err(path, f"{key}.quaternion", "order not stated: write quaternion_xyzw (x, y, z, w: ROS, scipy)"
+                       " or quaternion_wxyz (w, x, y, z: MuJoCo, Eigen)")
+        quat = [k for k in QUAT_KEYS if k in value]
+        if "position" not in value or len(quat) != 1:
+            what = "'position'" if "position" not in value else "exactly one of quaternion_xyzw / quaternion_wxyz"
+            raise _err(path, key, f"expected {what} (a 4x4 matrix, or position [3] + quaternion_xyzw [4])")
         t = _numbers(value["position"], path, f"{key}.position", 3)
-        q = _numbers(value["quaternion"], path, f"{key}.quaternion", 4)
+        q = _numbers(value[quat[0]], path, f"{key}.{quat[0]}", 4)
         if abs(np.linalg.norm(q) - 1.0) > QUAT_NORM_TOL:
-            raise _err(path, f"{key}.quaternion", f"norm {np.linalg.norm(q):.4f}, expected a unit quaternion (x, y, z, w)")
-        T = make_se3(quat_xyzw_to_matrix(q), t)
+            raise _err(path, f"{key}.{quat[0]}", f"norm {np.linalg.norm(q):.4f}, expected a unit quaternion")
+        T = make_se3(quat_xyzw_to_matrix(q[QUAT_KEYS[quat[0]]]), t)
     else:
         try:
             T = np.asarray(value, dtype=np.float64)
@@ -78,7 +87,36 @@ def transform_from_value(value, path, key: str) -> np.ndarray:
         check_se3(T, key)
     except ValueError as e:
         raise _err(path, "", str(e))
+    dist = float(np.linalg.norm(T[:3, 3]))
+    if dist > MAX_TRANSLATION_M:
+        raise _err(path, key, f"translation of {dist:.3g} m; expected metres (at most {MAX_TRANSLATION_M:g} m:"
+                   " millimetres?)")
     return T
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping key given twice (PyYAML keeps the last one)."""
+
+
+def _unique_mapping(loader, node, deep=False):
+    seen = set()
+    for k, _ in node.value:
+        key = loader.construct_object(k, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", k.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
+
+def _unique_json_object(pairs):
+    keys = [k for k, _ in pairs]
+    dup = next((k for k in keys if keys.count(k) > 1), None)
+    if dup is not None:
+        raise ValueError(f"duplicate key {dup!r}")
+    return dict(pairs)
 
 
 def _read_mapping(path: Path) -> dict:
@@ -87,9 +125,11 @@ def _read_mapping(path: Path) -> dict:
     except OSError as e:
         raise _err(path, "file", f"cannot be read ({e.strerror or type(e).__name__})")
     try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+        data = (json.loads(text, object_pairs_hook=_unique_json_object) if path.suffix.lower() == ".json"
+                else yaml.load(text, Loader=_UniqueKeyLoader))
     except (ValueError, yaml.YAMLError) as e:
-        raise _err(path, "file", f"not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'} ({str(e).splitlines()[0]})")
+        first = " ".join(str(e).split())  # PyYAML's message spans lines (mark, context)
+        raise _err(path, "file", f"not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'} ({first})")
     if not isinstance(data, dict):
         raise _err(path, "file", f"expected a mapping with keys {list(CALIB_KEYS)}, got {type(data).__name__}")
     return data

@@ -1,8 +1,9 @@
 """Validation of demonstration files: the first problem becomes a one-line :class:`DatasetError`
 naming the file, the demo and the key, instead of a shape error deep inside training.
 
-Checks keys, per-frame shapes, dtypes, one N per demo, actions in [-1, 1], finite values, SE(3)
-camera poses with orthonormal rotations, pinhole intrinsics, masks naming existing demos, and
+Checks keys, per-frame shapes, dtypes, one N per demo, unique demo numbers, actions in [-1, 1],
+finite values, SE(3) camera poses with orthonormal rotations, pinhole intrinsics, masks naming
+existing demos with disjoint train / valid splits, and
 that every image dataset can be read to its last frame (catches truncated files). Images are not
 read whole: a big file validates in the time it takes to read its low-dimensional arrays.
 """
@@ -131,6 +132,11 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
     demos = schema.sorted_demo_names(data.keys())
     if not demos:
         raise dataset_error(path, "data", "no demo_N groups")
+    seen = {}
+    for name in demos:  # demo_1 and demo_01 would become one episode of the buffer
+        other = seen.setdefault(schema.demo_index(name), name)
+        if other != name:
+            raise dataset_error(path, f"data/{name}", f"same demo number as data/{other}; expected unique demo_N names")
     fields = schema.ALL_FIELDS if require_rendered else tuple(x for x in schema.ALL_FIELDS if x not in schema.RENDERED_FIELDS)
     image_hw, num_samples, dims = {}, {}, {}
     # Real-robot recordings (synih.data.import_bag / import_lerobot) have no simulator scene to replay.
@@ -163,6 +169,13 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
             missing = sorted(set(names) - set(demos))
             if missing:
                 raise dataset_error(path, f"mask/{m}", f"names demos that do not exist: {missing[:3]}")
+        split = {}
+        for m in (m for m in schema.MASKS if m in masks):
+            for s_ in _read(masks[m], path, f"mask/{m}"):
+                name = s_.decode() if isinstance(s_, bytes) else str(s_)
+                if split.setdefault(name, m) != m:
+                    raise dataset_error(path, f"mask/{m}", f"{name} is also in mask/{split[name]}; the train and"
+                                        " valid splits must be disjoint (validation frames would leak into training)")
     return {"env_args": env_args, "demos": demos, "num_samples": num_samples, "image_hw": image_hw.get("hw", (None,))[0]}
 
 

@@ -229,6 +229,18 @@ def _check_pose(T: torch.Tensor, fovy: torch.Tensor, batch: int) -> torch.Tensor
         fovy = fovy[:, 0]
     if not fovy.is_floating_point() or tuple(fovy.shape) != (batch,):
         raise ValueError(f"fovy: expected float [{batch}] or [{batch}, 1] radians, got {fovy.dtype} {tuple(fovy.shape)}")
+    # One check per call (a host sync on GPU): NaN/inf would otherwise give a plausible-looking
+    # image, since the pose encoding maps them to finite numbers. (Meta tensors hold no values.)
+    if T.device.type == "meta":
+        return fovy
+    if not bool(torch.isfinite(T).all()):
+        b_ = int(torch.nonzero(~torch.isfinite(T).flatten(1).all(-1))[0, 0])
+        raise ValueError(f"T_av_ih: row {b_} has NaN/inf entries; expected a finite camera-to-camera pose")
+    bad = ~torch.isfinite(fovy) | (fovy <= 0) | (fovy >= math.pi)
+    if bool(bad.any()):
+        v = float(fovy[torch.nonzero(bad)[0, 0]])
+        hint = " (degrees? the field of view is in radians)" if math.pi <= v < 180 else ""
+        raise ValueError(f"fovy: {v}: expected a vertical field of view in radians, in (0, pi){hint}")
     return fovy
 
 

@@ -4,11 +4,10 @@ NVSModule speed flags, and bench/nvs_speed.py end to end. No test asserts a time
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
+import bench_scripts
 import pytest
 import torch
 from tensordict import TensorDict
@@ -19,14 +18,10 @@ from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, save_nvs
 TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
             unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
             clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=2)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("nvs_speed", ROOT / "bench" / "nvs_speed.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return bench_scripts.load("nvs_speed")
 
 
 def _model(seed=0, **overrides) -> NVSModel:

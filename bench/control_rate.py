@@ -106,9 +106,9 @@ def main(argv=None) -> dict:
 
     from synih import keys
     from synih.envs import EnvConfig
+    from synih.files import write_json
     from synih.modules.nvs import NVSModule, load_nvs
     from synih.modules.policy import load_policy
-    from synih.nvs_eval import write_json
     from synih.transforms import SynthesizeInHand
 
     spec = importlib.util.spec_from_file_location("nvs_speed", Path(__file__).with_name("nvs_speed.py"))

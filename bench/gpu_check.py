@@ -278,7 +278,7 @@ def main(argv=None) -> dict:
     if "pipeline" in sections:
         result["pipeline"] = check_pipeline(device, r, args.pipeline_timeout)
     result["wall_s"] = time.perf_counter() - t0
-    from synih.nvs_eval import write_json
+    from synih.files import write_json
 
     print("\n" + format_table(result))
     out = write_json(args.out, result)

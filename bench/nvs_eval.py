@@ -40,8 +40,9 @@ def main(argv=None) -> dict:
     import torch
 
     from synih.data.buffer import load_buffer
+    from synih.files import write_json
     from synih.modules.nvs import load_nvs
-    from synih.nvs_eval import evaluate_nvs, format_tables, write_json
+    from synih.nvs_eval import evaluate_nvs, format_tables
 
     torch.set_num_threads(args.threads)
     model = load_nvs(args.model).to(args.device)

@@ -250,7 +250,8 @@ def main(argv=None) -> dict:
         p.error("--checkpoint goes with --preset zeronvs")
 
     from synih import keys
-    from synih.nvs_eval import _evenly_spaced, image_metrics, mean_image, varying_pixel_mask, write_json
+    from synih.files import write_json
+    from synih.nvs_eval import _evenly_spaced, image_metrics, mean_image, varying_pixel_mask
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)

@@ -41,6 +41,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+from synih.files import atomic_path, write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 ABLATION_DIR = ROOT / "conf" / "ablation"
 BASE_TOKEN = "<base>"
@@ -236,9 +238,8 @@ def reuse_twin(job: Job, run_dir: Path, twin: Path) -> None:
     shutil.copyfile(twin / ".hydra" / "config.yaml", hydra_dir / "config.yaml")
     OmegaConf.save(OmegaConf.create(list(job.overrides)), hydra_dir / "overrides.yaml")
     (run_dir / "reused_from").write_text(f"{twin.resolve()}\n")
-    tmp = run_dir / f".results.json.{os.getpid()}.tmp"
-    shutil.copyfile(twin / "results.json", tmp)
-    os.replace(tmp, run_dir / "results.json")  # last: the job counts as done once everything is there
+    with atomic_path(run_dir / "results.json") as tmp:  # last: the job counts as done once everything is there
+        shutil.copyfile(twin / "results.json", tmp)
 
 
 def run_job(job: Job, run_dir: Path, force: bool = False, out_root: Path | None = None) -> Path:
@@ -349,13 +350,11 @@ CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_sta
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         w.writeheader()
         for r in rows:
             w.writerow({k: "" if r[k] is None else " ".join(r[k]) if k == "overrides" else r[k] for k in CSV_FIELDS})
-    os.replace(tmp, path)
 
 
 def bar_values(rows: list[dict]) -> tuple[list[str], list[str], dict]:
@@ -442,9 +441,7 @@ def report(ablation: Ablation, jobs: list[Job], root: Path) -> list[Path]:
     if not rows:
         raise FileNotFoundError(f"ablation {ablation.name}: no results.json under {root}/<job>/ yet")
     table = format_table(ablation, rows)
-    tmp = root / f".results.md.{os.getpid()}.tmp"
-    tmp.write_text(table + "\n")
-    os.replace(tmp, root / "results.md")
+    write_text(root / "results.md", table + "\n")
     write_csv(rows, root / "results.csv")
     if ablation.plot == "line":
         line_plot(ablation, rows, root / "results.png")

@@ -19,23 +19,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from synih.files import write_json
+
 
 def config_hash(spec: dict[str, Any]) -> str:
     """Stable 12-hex-digit hash of a JSON-serialisable dict (key order does not matter)."""
     blob = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON so a reader never sees a partial file (tmp file in the same folder + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 @contextmanager
@@ -95,7 +85,7 @@ class Artifact:
             if self.done and not force:
                 return self.dir, False
             self.dir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(self.dir / "spec.json", self.spec)
+            write_json(self.dir / "spec.json", self.spec)
             fn(self.dir)
             (self.dir / "DONE").touch()
             return self.dir, True

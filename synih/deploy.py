@@ -23,7 +23,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import sys
 import time
 from collections import deque
@@ -38,6 +37,7 @@ from tensordict import TensorDict
 
 from synih import keys
 from synih.data.import_bag import resize_image
+from synih.files import atomic_path
 from synih.modules.nvs import NVSModule
 from synih.modules.policy import VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor
@@ -204,10 +204,8 @@ def write_frames(log_path, out_png, every: int = 1, max_columns: int = 16) -> Pa
     width = max(r.shape[1] for r in rows)
     grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
     out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp.png")
-    Image.fromarray(grid).save(tmp)
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        Image.fromarray(grid).save(tmp)
     return out
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from synih.artifacts import write_json_atomic
+from synih.files import write_json
 
 
 def eval_seeds(num_seeds: int, seed_start: int = 0) -> list[int]:
@@ -127,5 +127,5 @@ def build_results(task: str, views: str, backbone: str, seeds: list[int], direct
 def write_results(run_dir: str | Path, results: dict[str, Any]) -> Path:
     """Write ``run_dir/results.json`` atomically (a reader never sees a partial file)."""
     path = Path(run_dir) / "results.json"
-    write_json_atomic(path, results)
+    write_json(path, results)
     return path

@@ -17,7 +17,6 @@ from __future__ import annotations
 import importlib.util
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -268,14 +267,3 @@ def format_tables(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write_json(path, obj) -> Path:
-    """Write ``obj`` as JSON atomically (tmp file + rename)."""
-    import json
-    import os
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
-    return path

@@ -404,7 +404,8 @@ def evaluate_cached(policy_dir: Path, env_cfg, kw: dict, videos: int = 0, video_
     errored trials are not kept; delete ``evals/`` to rerun."""
     import numpy as np
 
-    from synih.artifacts import config_hash, write_json_atomic
+    from synih.artifacts import config_hash
+    from synih.files import write_json
     from synih.rollout import Evaluation, evaluate_policy
 
     spec = {"version": EVAL_CACHE_VERSION, "policy": Path(policy_dir).parent.name, "env": dataclasses.asdict(env_cfg),
@@ -415,7 +416,7 @@ def evaluate_cached(policy_dir: Path, env_cfg, kw: dict, videos: int = 0, video_
         return Evaluation(np.ma.masked_array(json.loads(path.read_text())["success"], dtype=np.int64), [], [])
     out = evaluate_policy(policy_dir, env_cfg, videos=videos, video_dir=video_dir, **kw)
     if not out.errors:
-        write_json_atomic(path, {**spec, "success": out.success.filled(-1).tolist()})
+        write_json(path, {**spec, "success": out.success.filled(-1).tolist()})
     return out
 
 

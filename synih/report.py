@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 from pathlib import Path
+
+from synih.files import atomic_path, write_text
 
 SOURCE_ORDER = {"none": 0, "render": 1, "nvs": 2}  # columns: no in-hand view, the real one, the synthesized one
 
@@ -69,11 +70,11 @@ def load_results(root: str | Path) -> list[dict]:
 def publish(results: dict, root: str | Path, profile: str, arm: str | None = None) -> Path:
     """Copy one evaluation's results into the committed layout,
     ``root/<profile>[-<arm>]/<task>/<views>.json`` (atomically, replacing an earlier copy)."""
-    from synih.artifacts import write_json_atomic
+    from synih.files import write_json
 
     folder = f"{profile}-{arm}" if arm else profile
     path = Path(root) / folder / results["task"] / f"{results['views']}.json"
-    write_json_atomic(path, {k: v for k, v in results.items() if not k.startswith("_")})
+    write_json(path, {k: v for k, v in results.items() if not k.startswith("_")})
     return path
 
 
@@ -158,13 +159,11 @@ def format_results(results: list[dict]) -> str:
 
 def write_csv(results: list[dict], path: Path) -> None:
     cells = _cells(results)[0]
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["task", "config", "success_rate_mean", "success_rate_std", "seeds", "repeats", "errors"])
         for (t, label), c in sorted(cells.items()):
             w.writerow([t, label, c["mean"], c["std"], c["n"], c["repeats"], c["errors"]])
-    os.replace(tmp, path)
 
 
 def bar_chart(results: list[dict], path: Path) -> None:
@@ -207,12 +206,10 @@ def save_figure(fig, path: Path) -> None:
     """Save a matplotlib figure as PNG atomically (tmp file + rename) and close it."""
     import matplotlib.pyplot as plt
 
-    path = Path(path)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def log_results(logger, results: dict, chart: Path | None = None, videos=()) -> None:
@@ -237,9 +234,7 @@ def main(argv=None) -> None:
     out = Path(args.out or args.root)
     out.mkdir(parents=True, exist_ok=True)
     table = format_results(results)
-    tmp = out / f".results.md.{os.getpid()}.tmp"
-    tmp.write_text(table + "\n")
-    os.replace(tmp, out / "results.md")
+    write_text(out / "results.md", table + "\n")
     write_csv(results, out / "results.csv")
     bar_chart(results, out / "results.png")
     print(table)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from synih.artifacts import Artifact, config_hash, write_json_atomic
+from synih.artifacts import Artifact, config_hash
 
 
 def test_hash_ignores_key_order_and_sees_values():
@@ -51,13 +51,6 @@ def test_failed_build_is_not_marked_done_and_is_redone(tmp_path):
     assert built and art.done
     _, built_again = art.build(lambda d: None)
     assert not built_again
-
-
-def test_atomic_json_leaves_no_temp_files(tmp_path):
-    write_json_atomic(tmp_path / "r.json", {"a": 1})
-    write_json_atomic(tmp_path / "r.json", {"a": 2})
-    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
-    assert (tmp_path / "r.json").read_text().strip().startswith("{")
 
 
 def _hold(path, seconds):

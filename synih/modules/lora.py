@@ -16,6 +16,8 @@ from peft import LoraConfig, get_peft_model_state_dict, set_peft_model_state_dic
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from synih.files import atomic_path, write_json
+
 TARGET_MODULES = ("to_q", "to_k", "to_v", "to_out.0")
 ADAPTER_FILE, ADAPTER_CONFIG = "lora.safetensors", "lora.json"
 
@@ -57,12 +59,6 @@ def prepare_lora_finetune(model: nn.Module, *, rank: int = 128, alpha: float = 2
     return [p for p in model.parameters() if p.requires_grad]
 
 
-def _atomic_write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
-
-
 def save_lora(directory: str | os.PathLike, unet: nn.Module) -> Path:
     """Write the UNet's adapter weights (safetensors) and LoRA settings (JSON) into ``directory``."""
     cfg = getattr(unet, "peft_config", {}).get("default")
@@ -71,10 +67,9 @@ def save_lora(directory: str | os.PathLike, unet: nn.Module) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(unet).items()}
-    tmp = directory / f".{ADAPTER_FILE}.tmp"
-    save_file(state, str(tmp))
-    os.replace(tmp, directory / ADAPTER_FILE)
-    _atomic_write_json(directory / ADAPTER_CONFIG, {
+    with atomic_path(directory / ADAPTER_FILE) as tmp:
+        save_file(state, str(tmp))
+    write_json(directory / ADAPTER_CONFIG, {
         "rank": cfg.r, "alpha": cfg.lora_alpha, "dropout": cfg.lora_dropout,
         "target_modules": sorted(cfg.target_modules),
     })

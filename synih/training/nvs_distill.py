@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 
 from synih.data.buffer import DemoBuffer
+from synih.files import atomic_path
 from synih.modules.nvs import SAMPLERS, Condition, NVSModel, load_nvs, save_nvs
 from synih.training.nvs_trainer import autocast_dtype, frame_psnr_ssim, nvs_batch
 from synih.training.policy_trainer import Logger
@@ -178,10 +178,8 @@ class StudentDistiller:
         target = self.teacher_targets(frames[index].apply(lambda x: x.as_subclass(torch.Tensor)), noise)
         self.log({"distill/teacher_seconds": time.perf_counter() - t0})
         pairs = {"index": index, "noise": noise, "target": target}
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        save_file(pairs, tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            save_file(pairs, tmp)
         return pairs
 
     # --- the student --------------------------------------------------------------------------

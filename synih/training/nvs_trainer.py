@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
 import shutil
 import time
 from contextlib import contextmanager
@@ -35,6 +34,7 @@ from torchmetrics.functional.image import peak_signal_noise_ratio, structural_si
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
+from synih.files import atomic_path
 from synih.modules.checkpoint import newest_readable, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.lora import prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, save_nvs
@@ -156,10 +156,8 @@ def write_png(path: Path, image: np.ndarray) -> Path:
     from PIL import Image
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    Image.fromarray(image).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
     return path
 
 

@@ -101,7 +101,7 @@ class PeakMemory:
 
 def _inputs(frames, b: int, device):
     """(av, ih, T, fovy) of the first ``b`` frames, cycling if there are fewer."""
-    from synih.training.nvs_trainer import nvs_batch
+    from synih.modules.nvs import nvs_batch
 
     idx = torch.arange(b) % frames.batch_size[0]
     return tuple(x.to(device) for x in nvs_batch(frames[idx]))

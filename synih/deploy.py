@@ -36,8 +36,8 @@ import torch
 from tensordict import TensorDict
 
 from synih import keys
-from synih.data.import_bag import resize_image
 from synih.files import atomic_path
+from synih.images import resize_image
 from synih.modules.nvs import NVSModule
 from synih.modules.policy import VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor

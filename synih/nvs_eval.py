@@ -25,8 +25,7 @@ from torchmetrics.functional.image import peak_signal_noise_ratio, structural_si
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
-from synih.modules.nvs import NVSModel, NVSModule
-from synih.training.nvs_trainer import autocast_dtype, nvs_batch
+from synih.modules.nvs import NVSModel, NVSModule, autocast_dtype, nvs_batch
 
 LATENCY_STEPS = (50, 20, 10, 4)
 METHODS = ("nvs", "av_resized", "mean_train_ih")

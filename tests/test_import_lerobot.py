@@ -12,10 +12,10 @@ import h5py
 import numpy as np
 import pytest
 
-from synih.data.import_bag import resize_image
 from synih.data.import_lerobot import FKSource, LeRobotImportConfig, PoseSource, import_lerobot, main
 from synih.data.validate import validate_dataset
 from synih.geometry import invert_se3, look_at, make_se3, quat_xyzw_to_matrix, relative_pose
+from synih.images import resize_image
 
 FPS = 10
 LENGTHS = (4, 3, 5)  # frames per episode

@@ -15,9 +15,9 @@ from PIL import Image
 from synih import keys
 from synih.data.buffer import load_buffer
 from synih.modules.checkpoint import load_extra_state
-from synih.modules.nvs import NVSConfig, NVSModel, load_nvs
+from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, nvs_batch
 from synih.nvs_eval import evaluate_nvs, format_tables, timed_sample
-from synih.training.nvs_trainer import NVSTrainer, NVSTrainerConfig, nvs_batch, train_nvs
+from synih.training.nvs_trainer import NVSTrainer, NVSTrainerConfig, train_nvs
 
 SIZE = 32
 TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),

@@ -5,7 +5,7 @@ Imports are kept light: ``synih.data.collect`` / ``synih.data.rerender`` import 
 only when used.
 """
 
-from synih.data.buffer import DemoBuffer, PolicyWindows, WindowSampler, build_buffer, buffer_dir, load_buffer
+from synih.data.buffer import DemoBuffer, PolicyWindows, WindowSampler, buffer_dir, build_buffer, load_buffer
 from synih.data.hdf5 import DemoReader, DemoWriter, Episode, open_dataset
 from synih.data.validate import DatasetError, validate_dataset
 

@@ -35,14 +35,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from synih.data import schema
 from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
 from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
 from synih.geometry import make_se3, quat_xyzw_to_matrix
+from synih.images import resize_image
 
 ENCODINGS = ("rgb8", "bgr8")
 
@@ -91,15 +90,6 @@ def image_to_rgb(msg, where: str) -> np.ndarray:
         raise ValueError(f"{where}: image data {data.size} bytes, expected {h} rows of step {step} >= {3 * w}")
     img = data[: h * step].reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
     return np.array(img[..., ::-1] if msg.encoding == "bgr8" else img)  # a writable copy
-
-
-def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """[H, W, 3] uint8 -> [h, w, 3] uint8, bilinear (antialiased when shrinking)."""
-    if img.shape[:2] == tuple(size):
-        return img
-    x = torch.from_numpy(img).permute(2, 0, 1)[None].float()
-    y = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
-    return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:

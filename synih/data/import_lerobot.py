@@ -29,7 +29,7 @@ as there (agent view T_W->AV, in-hand T_W->AV @ T_AV->IH(t)). Intrinsics: ``K_av
 calibration file (:func:`synih.data.calibration.load_intrinsics`), else
 ``features[<camera>]["info"]["intrinsics"]`` of info.json (not a LeRobot standard field; same
 format), taken at the video's resolution unless a ``size`` is given, and scaled to ``size``.
-Images are resized bilinearly (:func:`synih.data.import_bag.resize_image`).
+Images are resized bilinearly (:func:`synih.images.resize_image`).
 
 Actions, states, rewards and ``model_file`` follow the bag importer (next end-effector
 displacement / ``pos_scale`` + gripper opening in [-1, 1]; the dataset's own ``action`` is in the
@@ -62,10 +62,11 @@ from synih.data import schema
 from synih.data.calibration import Calibration, intrinsics_from_value, load_calibration, load_intrinsics
 from synih.data.export_lerobot import camera_key
 from synih.data.hdf5 import DemoWriter, Episode
+from synih.data.import_bag import scale_intrinsics
 from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
-from synih.data.import_bag import resize_image, scale_intrinsics
 from synih.data.validate import validate_dataset
 from synih.geometry import make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from synih.images import resize_image
 
 SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
 QUAT_ORDERS = ("xyzw", "wxyz")

@@ -524,6 +524,25 @@ class NVSModel(nn.Module):
         return ((img + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
 
 
+def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
+    """The training/evaluation autocast dtype of an ``amp`` setting ("none" | "bf16" | "auto") on
+    ``device``: bf16 when asked, or for "auto" where bf16 is the device's fast low precision."""
+    if amp == "bf16" or (amp == "auto" and NVSModule.fast_amp_dtype(device) == torch.bfloat16):
+        return torch.bfloat16
+    return None
+
+
+def nvs_batch(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(av uint8 [B,3,H,W], ih uint8 [B,3,H,W], T_av_ih [B,4,4], AV fovy [B,1]) of a frame batch."""
+    out = []
+    for k in (keys.AV_IMAGE, keys.IH_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)):
+        x = td.get(k, None)
+        if x is None:
+            raise KeyError(f"NVS batch: no {k!r} (have {sorted(map(str, td.keys(True, True)))})")
+        out.append(x.as_subclass(torch.Tensor))
+    return tuple(out)
+
+
 class NVSModule(TensorDictModuleBase):
     """TensorDictModule: AV image + T_AV->IH + AV fovy -> synthesized in-hand image.
 

@@ -37,8 +37,8 @@ from tensordict import TensorDict
 
 from synih.data.buffer import DemoBuffer
 from synih.files import atomic_path
-from synih.modules.nvs import SAMPLERS, Condition, NVSModel, load_nvs, save_nvs
-from synih.training.nvs_trainer import autocast_dtype, frame_psnr_ssim, nvs_batch
+from synih.modules.nvs import SAMPLERS, Condition, NVSModel, autocast_dtype, load_nvs, nvs_batch, save_nvs
+from synih.training.nvs_trainer import frame_psnr_ssim
 from synih.training.policy_trainer import Logger
 
 

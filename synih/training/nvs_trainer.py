@@ -25,22 +25,18 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 import torch
 from diffusers.optimization import get_scheduler
 from diffusers.training_utils import EMAModel
 from tensordict import TensorDict
 from torchmetrics.functional.image import peak_signal_noise_ratio, structural_similarity_index_measure
 
-from synih import keys
 from synih.data.buffer import DemoBuffer
-from synih.files import atomic_path
+from synih.images import image_grid, write_png
 from synih.modules.checkpoint import newest_readable, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.lora import prepare_lora_finetune, save_lora
-from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, save_nvs
+from synih.modules.nvs import NVSConfig, NVSModel, autocast_dtype, load_nvs, load_zeronvs, nvs_batch, save_nvs
 from synih.training.policy_trainer import Logger
-
-FOVY_AV = keys.fovy_key(keys.AGENTVIEW)
 
 
 @dataclass
@@ -106,59 +102,6 @@ class NVSTrainerConfig:
             raise ValueError(f"NVSTrainerConfig.finetune={self.finetune!r}: expected 'full' or 'lora'")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"NVSTrainerConfig.time_budget_s={self.time_budget_s}: expected > 0 or None")
-
-
-def bf16_is_fast(device: torch.device) -> bool:
-    """Whether bfloat16 autocast speeds this device up (CUDA with bf16; CPUs with AMX tiles)."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    if device.type == "cpu":
-        return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)())
-    return False
-
-
-def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for an ``amp`` setting on ``device`` (None: full precision)."""
-    if amp == "bf16" or (amp == "auto" and bf16_is_fast(device)):
-        return torch.bfloat16
-    return None
-
-
-def nvs_batch(td: TensorDict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(av uint8 [B,3,H,W], ih uint8 [B,3,H,W], T_av_ih [B,4,4], AV fovy [B,1]) of a frame batch."""
-    out = []
-    for k in (keys.AV_IMAGE, keys.IH_IMAGE, keys.T_AV_IH, FOVY_AV):
-        x = td.get(k, None)
-        if x is None:
-            raise KeyError(f"NVS batch: no {k!r} (have {sorted(map(str, td.keys(True, True)))})")
-        out.append(x.as_subclass(torch.Tensor))
-    return tuple(out)
-
-
-def image_grid(columns: list[torch.Tensor], rows: int | None = None, pad: int = 2) -> np.ndarray:
-    """uint8 HWC grid of ``columns`` (each uint8 [B, 3, H, W]), one row per frame, white padding."""
-    rows = min(c.shape[0] for c in columns) if rows is None else rows
-    h = max(c.shape[-2] for c in columns)
-    w = sum(c.shape[-1] for c in columns) + pad * (len(columns) + 1)
-    grid = np.full((rows * (h + pad) + pad, w, 3), 255, np.uint8)
-    for r in range(rows):
-        x = pad
-        for c in columns:
-            img = c[r].permute(1, 2, 0).cpu().numpy()
-            y = pad + r * (h + pad)
-            grid[y : y + img.shape[0], x : x + img.shape[1]] = img
-            x += img.shape[1] + pad
-    return grid
-
-
-def write_png(path: Path, image: np.ndarray) -> Path:
-    """Write a uint8 HWC image as PNG atomically (tmp file + rename)."""
-    from PIL import Image
-
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        Image.fromarray(image).save(tmp, format="PNG")
-    return path
 
 
 def frame_psnr_ssim(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

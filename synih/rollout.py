@@ -3,8 +3,11 @@
 The env is ``TransformedEnv(base, Compose(per-step in-hand source?, frame recorder?,
 obs_history_transforms, chunk_executor, synthesis?))`` (synthesis runs once per policy query)
 with ``base`` one :class:`RobosuiteEnv` (``workers=1``, trials run one after the other) or one
-``ParallelEnv`` kept for the whole evaluation, running one trial per worker.
-A trial is defined the same way on both paths, so its result does not depend on ``workers``:
+``ParallelEnv`` kept for the whole evaluation, running a queue of trials (:func:`run_queue`): a
+worker whose trial ends starts the next one at once (a partial reset of its row) while the
+others go on, and the policy (and the synthesizer) answers all running rows in one batch.
+A trial is defined the same way on both paths, so its result does not depend on ``workers``
+or on which worker ran it after which trial:
 
 - every env is built from the same ``env_config`` (its ``seed`` fixes the model, e.g. object
   sizes) with ``horizon = max_steps``; before the trial's reset the env is reseeded with the
@@ -15,8 +18,8 @@ A trial is defined the same way on both paths, so its result does not depend on 
 
 A trial succeeds if the env reports ``terminated`` (= task success) before ``max_steps`` env
 steps. A worker process that dies (crash, OOM kill) makes the batched step/reset raise: the
-ParallelEnv is rebuilt and the batch re-run, up to ``retries`` times; after that its trials are
-recorded as errors (masked in ``Evaluation.success``), never as failures.
+ParallelEnv is rebuilt and the trials that were running re-run, each up to ``retries`` times;
+after that they are recorded as errors (masked in ``Evaluation.success``), never as failures.
 
 Videos: the first ``videos`` trials run on an env of their own that also renders the real
 in-hand camera (under ``keys.IH_IMAGE_GT`` where the policy does not read the rendered image:
@@ -30,6 +33,7 @@ import dataclasses
 import functools
 import logging
 import math
+from collections import deque
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
@@ -117,6 +121,57 @@ def run_batch(env: TransformedEnv, policy: VisuomotorPolicy, trials: Sequence[tu
         base[j].set_seed(int(seed), static_seed=True)
     actor = RowActors(policy, [trial_seed(s, r) for s, r in trials])
     return env.rollout(queries, actor, break_when_any_done=False, break_when_all_done=True)
+
+
+def run_queue(env: TransformedEnv, policy: VisuomotorPolicy, todo: deque, queries: int, on_done,
+              running: list) -> None:
+    """Run the trials of ``todo`` [(seed, repeat)] on an eval env over a ``ParallelEnv``, each
+    worker taking the next trial as soon as its own ends; ``on_done(trial, success)`` per trial.
+
+    A trial starts with its worker reseeded and its row's noise generator seeded as in
+    :func:`run_trial`, then a reset of that row only; it ends at its first ``done`` (success:
+    ``terminated``) or after ``queries`` policy queries. Each step queries the policy once for
+    every running row; a worker with no trial left stops stepping. ``running`` is kept equal to
+    the trials in flight (so a caller can re-run them after a worker crash)."""
+    base = env.base_env
+    n = base.num_workers
+    actors = RowActors(policy, [0] * n)
+    slot: list[tuple[int, int] | None] = [None] * n
+    asked = [0] * n
+
+    def start(j: int) -> None:
+        slot[j], asked[j] = (todo.popleft() if todo else None), 0
+        if slot[j] is not None:
+            seed, repeat = slot[j]
+            base[j].set_seed(int(seed), static_seed=True)
+            actors.actors[j].set_seed(trial_seed(seed, repeat))
+        running[:] = [t for t in slot if t is not None]
+
+    for j in range(n):
+        start(j)
+    td = env.reset()
+    while any(t is not None for t in slot):
+        active = torch.tensor([t is not None for t in slot])
+        if not active.all():
+            td.set("_step", active.unsqueeze(-1))  # idle workers do not step
+        td = env.step(actors(td))
+        done = td.get(("next", "done")).reshape(n)
+        terminated = td.get(("next", "terminated")).reshape(n)
+        ended = torch.zeros(n, dtype=torch.bool)
+        for j in range(n):
+            if slot[j] is None:
+                continue
+            asked[j] += 1
+            if bool(done[j]) or asked[j] >= queries:
+                on_done(slot[j], bool(terminated[j]))
+                ended[j] = True
+                start(j)
+        td = env.step_mdp(td)
+        td.pop("_step", None)
+        if ended.any():
+            td.set("_reset", ended.unsqueeze(-1))
+            td = env.reset(td)
+            td.pop("_reset", None)
 
 
 class StepInputWithout(Transform):
@@ -208,16 +263,18 @@ class Evaluation:
 
 
 class _Runner:
-    """Runs trials on one eval env: in-process (``workers=1``, one trial per batch) or one
-    ``ParallelEnv`` of ``workers`` kept across batches (a short batch is padded with copies of
-    its first trial, whose results are dropped). ``close`` after a worker crash; the next batch
-    rebuilds the env."""
+    """Runs trials on one eval env: in-process (``workers=1``, one trial at a time), or one
+    ``ParallelEnv`` of ``workers``: a trial queue (:func:`run_queue`), or, for recorded trials,
+    lock-step batches (a short batch is padded with copies of its first trial, whose results are
+    dropped) so that each row's frames are one trial's. ``close`` after a worker crash; the next
+    run rebuilds the env."""
 
     def __init__(self, policy, base_fn: Callable[[], EnvBase], in_hand_factory, workers: int, queries: int,
                  panels: Sequence | None = None):
         self.policy, self.base_fn, self.in_hand_factory = policy, base_fn, in_hand_factory
         self.workers, self.queries, self.panels = workers, queries, panels
         self.env, self.recorder, self._procs = None, None, []
+        self.running: list[tuple[int, int]] = []  # the queue's trials in flight
 
     def _build(self) -> None:
         parallel = self.workers > 1
@@ -240,6 +297,12 @@ class _Runner:
             ok = first_episode_success(run_batch(self.env, self.policy, rows, self.queries)).tolist()[: len(batch)]
         frames = self.recorder.frames[: len(batch)] if self.recorder is not None else [[] for _ in batch]
         return ok, frames
+
+    def queue(self, todo: deque, on_done) -> None:
+        """Run every trial of ``todo`` (popped as they start) on the ParallelEnv's trial queue."""
+        if self.env is None:
+            self._build()
+        run_queue(self.env, self.policy, todo, self.queries, lambda trial, ok: on_done(trial, ok, []), self.running)
 
     def crashed(self) -> bool:
         """Whether a worker process of the current env has died."""
@@ -270,9 +333,39 @@ class _Runner:
         self.env, self.recorder, self._procs = None, None, []
 
 
+def _run_queued(runner: _Runner, trials, retries: int, on_done) -> list[TrialError]:
+    """Run ``trials`` on the runner's trial queue; when a worker dies, the trials in flight go
+    back to the front of the queue on a rebuilt env, each up to ``retries`` times, then are
+    reported as errors."""
+    errors, failed = [], {}
+    todo = deque(trials)
+    try:
+        while todo:
+            try:
+                runner.queue(todo, on_done)
+            except Exception as err:
+                if not runner.crashed():
+                    raise
+                lost, message = list(runner.running), f"eval worker died ({type(err).__name__}: {err})"
+                log.warning("trials %s: %s", lost, message)
+                runner.close()
+                for trial in reversed(lost):
+                    failed[trial] = failed.get(trial, 0) + 1
+                    if failed[trial] > retries:
+                        errors.append(TrialError(*trial, f"{message}, attempt {failed[trial]} of {retries + 1}"))
+                    else:
+                        todo.appendleft(trial)
+    finally:
+        runner.close()
+    return sorted(errors)
+
+
 def _run_trials(runner: _Runner, trials, retries: int, on_done) -> list[TrialError]:
-    """Run ``trials`` [(seed, repeat)] in batches of ``runner.workers``; a batch whose worker dies
-    is re-run on a rebuilt env up to ``retries`` times, then reported as errors."""
+    """Run ``trials`` [(seed, repeat)]: on the trial queue (several workers, nothing recorded), or
+    in batches of ``runner.workers``; a batch whose worker dies is re-run on a rebuilt env up to
+    ``retries`` times, then reported as errors."""
+    if runner.workers > 1 and not runner.panels:
+        return _run_queued(runner, trials, retries, on_done)
     errors = []
     try:
         for start in range(0, len(trials), runner.workers):

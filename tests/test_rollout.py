@@ -225,6 +225,42 @@ def scripted_lift(config, **kw):
     return ScriptedOutcomeLift(config, **kw)
 
 
+class NoiseOutcomeLift(RobosuiteEnv):
+    """Succeeds at its 3rd env step when the trial's first action has a positive x command: the
+    outcome depends on the seed's initial state and the trial's policy noise, and trials end at
+    different times (3 steps or the step limit), so a trial queue interleaves them."""
+
+    def _reset(self, tensordict=None, **kwargs):
+        self.first = None
+        return super()._reset(tensordict, **kwargs)
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        if self.first is None:
+            self.first = float(tensordict[keys.ACTION][0])
+        if self._elapsed >= 3 and self.first > 0:
+            for key in ("terminated", "done"):
+                out[key] = torch.ones_like(out[key])
+        return out
+
+
+def noise_outcome_lift(config):
+    return NoiseOutcomeLift(config)
+
+
+@pytest.mark.slow
+def test_trial_queue_gives_every_trial_the_outcome_it_has_alone():
+    """workers=2 runs a trial queue (a worker whose trial ends takes the next at once): each of the
+    10 trials, of different lengths, ends as it does with workers=1."""
+    policy, cfg = tiny_policy(), env_config()
+    seeds = [0, 1, 2, 3, 4]
+    queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift)
+    serial = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=1, env_fn=noise_outcome_lift)
+    assert queued.errors == [] and serial.errors == []
+    assert queued.success.tolist() == serial.success.tolist()
+    assert 0 < int(serial.success.sum()) < 10  # both outcomes occur: the comparison can fail
+
+
 @pytest.mark.slow
 def test_a_killed_worker_is_replaced_and_its_trials_rerun(tmp_path):
     policy, cfg, seeds = tiny_policy(), env_config(), [0, 1, 2]

@@ -51,11 +51,15 @@ class SynthesizeInHand(ModuleTransform):
         lead = av.shape[:-3]
         av, pose, fov = av.reshape(-1, *av.shape[-3:]), pose.reshape(-1, 4, 4), fov.reshape(lead.numel(), -1)
         signatures = self.signatures(av, pose, fov)
+        # A batched env's partial step leaves all-zero rows for the workers it did not step
+        # (finished or idle): no camera there, nothing to synthesize; they get a zero image.
+        placeholder = (pose[:, 3, 3] == 0).tolist()
         known, todo = dict(self._previous), []
         for i, sig in enumerate(signatures):
-            if sig not in known:
+            if sig not in known and not placeholder[i]:
                 known[sig] = None
                 todo.append(i)
+        new = None
         if todo:
             idx = torch.tensor(todo, device=av.device)
             batch = TensorDict({av_key: av[idx], pose_key: pose[idx], fov_key: fov[idx]}, batch_size=[len(todo)])
@@ -63,12 +67,15 @@ class SynthesizeInHand(ModuleTransform):
                 new = self.module(batch).get(self.module.out_keys[0])
             for j, i in enumerate(todo):
                 known[signatures[i]] = new[j]
-        out = torch.stack([known[sig] for sig in signatures])
-        self._previous = {sig: known[sig] for sig in signatures}
+        if any(placeholder):
+            hw = self.module.out_hw or tuple(av.shape[-2:])
+            zero = torch.zeros(3, *hw, dtype=torch.uint8, device=av.device if new is None else new.device)
+        out = torch.stack([zero if placeholder[i] else known[sig] for i, sig in enumerate(signatures)])
+        self._previous = {sig: known[sig] for i, sig in enumerate(signatures) if not placeholder[i]}
         next_tensordict.set(self.module.out_keys[0], out.reshape(*lead, *out.shape[-3:]))
         self.seconds += time.perf_counter() - t0
         self.frames += len(todo)
-        self.served += len(signatures)
+        self.served += len(signatures) - sum(placeholder)
         return next_tensordict
 
     @staticmethod

@@ -249,13 +249,19 @@ def noise_outcome_lift(config):
 
 
 @pytest.mark.slow
-def test_trial_queue_gives_every_trial_the_outcome_it_has_alone():
+@pytest.mark.parametrize("views", ["av_gtih", "av_synih"])
+def test_trial_queue_gives_every_trial_the_outcome_it_has_alone(views):
     """workers=2 runs a trial queue (a worker whose trial ends takes the next at once): each of the
-    10 trials, of different lengths, ends as it does with workers=1."""
-    policy, cfg = tiny_policy(), env_config()
+    10 trials, of different lengths, ends as it does with workers=1; with synthesis, the rows of
+    finished or idle workers are not synthesized."""
+    policy = tiny_policy(views)
+    cfg = env_config() if views == "av_gtih" else EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,))
+    factory = tiny_regressor if views == "av_synih" else None
     seeds = [0, 1, 2, 3, 4]
-    queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift)
-    serial = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=1, env_fn=noise_outcome_lift)
+    queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift,
+                             in_hand_transform_factory=factory)
+    serial = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=1, env_fn=noise_outcome_lift,
+                             in_hand_transform_factory=factory)
     assert queued.errors == [] and serial.errors == []
     assert queued.success.tolist() == serial.success.tolist()
     assert 0 < int(serial.success.sum()) < 10  # both outcomes occur: the comparison can fail

@@ -304,3 +304,37 @@ def test_missing_inputs_one_line_errors(tmp_path, dataset, kwargs, match):
     with pytest.raises(ValueError, match=match) as e:
         import_lerobot(root, calib, tmp_path / "out.hdf5", cfg)
     assert "\n" not in str(e.value) and not (tmp_path / "out.hdf5").exists()
+
+
+def _agent_views(out):
+    with h5py.File(out, "r") as f:
+        return [f[f"data/{n}/obs/agentview_extrinsic"][0].astype(np.float64) for n in sorted(f["data"])]
+
+
+def test_a_subset_or_an_extension_keeps_the_fixed_camera_where_it_is(tmp_path, dataset, capsys):
+    """T_av_ih_t0 was measured at episode 0's first frame: importing episodes 1, 2 names it with
+    t0_episode; extending a file keeps the file's camera; a calibration that moves it is refused."""
+    root, _, calib = dataset
+    pose = PoseSource("observation.state", index=0)
+    cfg = lambda eps: LeRobotImportConfig(AV_KEY, IH_KEY, pose, size=SIZE, tolerance_ms=10.0, episodes=eps)  # noqa: E731
+    guessed = import_lerobot(root, calib, tmp_path / "guess.hdf5", cfg((1, 2))) and _agent_views(tmp_path / "guess.hdf5")
+    assert "taken as measured at the first frame of episode 1" in capsys.readouterr().err
+    assert not np.allclose(guessed[0], T_W_AV, atol=1e-3)  # the guess is wrong here: hence t0_episode
+    named = tmp_path / "named.json"
+    named.write_text(json.dumps({**json.loads(calib.read_text()), "t0_episode": 0}))
+    import_lerobot(root, named, tmp_path / "subset.hdf5", cfg((1, 2)))
+    assert all(np.allclose(T, T_W_AV, atol=2e-5) for T in _agent_views(tmp_path / "subset.hdf5"))
+    out = tmp_path / "grown.hdf5"
+    import_lerobot(root, calib, out, cfg((0,)))
+    import_lerobot(root, calib, out, cfg((1, 2)), extend=True)  # no t0_episode: the file's camera is kept
+    assert len(_agent_views(out)) == 3 and all(np.allclose(T, T_W_AV, atol=2e-5) for T in _agent_views(out))
+    before = out.read_bytes()
+    moved = tmp_path / "moved.json"
+    moved.write_text(json.dumps({**json.loads(calib.read_text()), "t0_episode": 1}))  # measured elsewhere: moves it
+    with pytest.raises(ValueError, match=r"places the agent-view camera .* cm .* from where .*grown.hdf5 has it") as e:
+        import_lerobot(root, moved, out, cfg((2,)), extend=True)
+    assert "\n" not in str(e.value) and out.read_bytes() == before
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**json.loads(calib.read_text()), "t0_episode": 9}))
+    with pytest.raises(ValueError, match="t0_episode 9 is not an episode"):
+        import_lerobot(root, bad, tmp_path / "x.hdf5", cfg((1,)))

@@ -10,7 +10,9 @@ each either as a 4x4 matrix (list of 4 rows) or as ``{position: [x, y, z], quate
 are common and either reads as a valid rotation). Positions are metres: a translation over
 :data:`MAX_TRANSLATION_M` is refused (millimetres, most likely), as is a key given twice.
 Optionally ``K_av`` / ``K_ih``: camera intrinsics, a 3x3 matrix or ``{fx, fy, cx, cy[, size: [H, W]]}``
-(used by :mod:`synih.data.import_lerobot` when the dataset has none).
+(used by :mod:`synih.data.import_lerobot` when the dataset has none), and ``t0_episode``: the
+LeRobot episode at whose first frame ``T_av_ih_t0`` was measured (default: the first imported
+frame), so that importing a subset of episodes still places the fixed camera where it was.
 Camera frames use OpenCV axes (x right, y down, z forward), like every pose in our files.
 :func:`synih.geometry.calibrate_world_to_av` turns them into T_W->AV (see :mod:`synih.data.import_bag`).
 """
@@ -39,6 +41,7 @@ class Calibration:
 
     T_gripper_ih: np.ndarray
     T_av_ih_t0: np.ndarray
+    t0_episode: int | None = None  # where T_av_ih_t0 was measured (LeRobot imports); None: the first imported frame
 
     def __post_init__(self):
         for k in CALIB_KEYS:
@@ -142,7 +145,10 @@ def load_calibration(path) -> Calibration:
     for k in CALIB_KEYS:
         if k not in data:
             raise _err(path, k, f"missing (expected keys {list(CALIB_KEYS)})")
-    return Calibration(**{k: transform_from_value(data[k], path, k) for k in CALIB_KEYS})
+    t0 = data.get("t0_episode")
+    if t0 is not None and (isinstance(t0, bool) or not isinstance(t0, int) or t0 < 0):
+        raise _err(path, "t0_episode", f"{t0!r}, expected a LeRobot episode index (an integer >= 0)")
+    return Calibration(**{k: transform_from_value(data[k], path, k) for k in CALIB_KEYS}, t0_episode=t0)
 
 
 def intrinsics_from_value(value, path, key: str) -> tuple[np.ndarray, tuple[int, int] | None]:

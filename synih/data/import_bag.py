@@ -39,7 +39,7 @@ import numpy as np
 from synih.data import schema
 from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
-from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
+from synih.data.real_episode import check_import_settings, print_import_summary, real_episode, world_to_av_of
 from synih.geometry import make_se3, quat_xyzw_to_matrix
 from synih.images import resize_image
 
@@ -246,14 +246,15 @@ def build_episode(data: dict, calib: Calibration, cfg: ImportConfig, T_w_av: np.
 
 def import_bags(bags, calib, out, cfg: ImportConfig = ImportConfig(), extend: bool = False) -> list[dict]:
     """Import each bag as one demo of ``out`` (written atomically). ``calib``: a path or a
-    :class:`Calibration`. T_W->AV comes from the first bag's first kept frame. Returns one report per bag."""
+    :class:`Calibration`. T_W->AV comes from the first bag's first kept frame, or with ``extend`` from the
+    file being extended (the camera is fixed). Returns one report per bag."""
     calib = calib if isinstance(calib, Calibration) else load_calibration(calib)
     bags = [Path(b) for b in bags]
     if not bags:
         raise ValueError("import_bags: expected at least one bag")
     env_kwargs = {"source": "rosbag", "bags": [str(b) for b in bags], "topics": dataclasses.asdict(cfg.topics),
                   "tolerance_ms": cfg.tolerance_ms, "image_size": list(cfg.size), "pos_scale": cfg.pos_scale}
-    reports, T_w_av = [], None
+    reports, T_w_av = [], world_to_av_of(out, extend)  # an extension keeps the file's camera
     with DemoWriter(out, schema.env_args(cfg.env_name, env_kwargs), extend=extend) as writer:
         for bag in bags:
             data = read_bag(bag, cfg)

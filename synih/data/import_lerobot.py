@@ -63,9 +63,15 @@ from synih.data.calibration import Calibration, intrinsics_from_value, load_cali
 from synih.data.export_lerobot import camera_key
 from synih.data.hdf5 import DemoWriter, Episode
 from synih.data.import_bag import scale_intrinsics
-from synih.data.real_episode import check_import_settings, print_import_summary, real_episode
+from synih.data.real_episode import (
+    check_import_settings,
+    check_same_camera,
+    print_import_summary,
+    real_episode,
+    world_to_av_of,
+)
 from synih.data.validate import validate_dataset
-from synih.geometry import make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from synih.geometry import calibrate_world_to_av, make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from synih.images import resize_image
 
 SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
@@ -524,7 +530,7 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
     grip_key = cfg.gripper_key or pose_key
     feature(info, grip_key, "--gripper-key", root)
     grip_idx = select(info, root, grip_key, cfg.gripper_names, "--gripper-names") if cfg.gripper_names else None
-    episodes = read_episodes(root, (cfg.av_key, cfg.ih_key))
+    all_episodes = episodes = read_episodes(root, (cfg.av_key, cfg.ih_key))
     have = [int(r["episode_index"]) for r in episodes]
     if cfg.episodes:
         missing = [e for e in cfg.episodes if e not in have]
@@ -541,7 +547,21 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
                   "camera_features": cfg.camera_features, "action_key": cfg.action_key,
                   "gripper_pose": {"pose_key": cfg.pose.key, "quat_order": cfg.pose.quat_order} if cfg.pose else
                   {"mjcf": str(cfg.fk.mjcf), "joint_key": cfg.fk.joint_key, "body": cfg.fk.body, "units": cfg.fk.units}}
-    reports, T_w_av = [], None
+    reports, T_w_av = [], world_to_av_of(out, extend)
+    if calib is not None and calib.t0_episode is not None:  # where T_av_ih_t0 was measured: its first frame
+        t0 = [r for r in all_episodes if int(r["episode_index"]) == calib.t0_episode]
+        if not t0:
+            raise ValueError(f"{calibration}: t0_episode {calib.t0_episode} is not an episode of {root} ({have[0]}..{have[-1]})")
+        pose0 = reader.rows(t0[0])[pose_key][:1, pose_idx]
+        T_w_g0 = fk(pose0) if fk is not None else pose_matrices(pose0, cfg.pose.quat_order, f"{root}: t0_episode")
+        T_new = calibrate_world_to_av(T_w_g0[0], calib.T_gripper_ih, calib.T_av_ih_t0)
+        if T_w_av is not None:
+            check_same_camera(T_w_av, T_new, out, f"{calibration} (t0_episode {calib.t0_episode})")
+        T_w_av = T_new
+    elif calib is not None and T_w_av is None and episodes[0] is not all_episodes[0]:
+        print(f"warning: {calibration}: T_av_ih_t0 taken as measured at the first frame of episode"
+              f" {int(episodes[0]['episode_index'])} (the first imported); if it was measured elsewhere, name that"
+              " episode with t0_episode", file=sys.stderr)
     with DemoWriter(out, schema.env_args(cfg.env_name, env_kwargs), extend=extend) as writer:
         for ep in episodes:
             e = int(ep["episode_index"])

@@ -25,6 +25,32 @@ def check_import_settings(size, tolerance_ms: float, pos_scale: float) -> None:
         raise ValueError(f"pos_scale={pos_scale}: expected > 0")
 
 
+def world_to_av_of(out, extend: bool) -> np.ndarray | None:
+    """T_W->AV [4, 4] of the demonstration file being extended (its first frame's agent-view
+    extrinsic: the camera is fixed), or None when there is no such file. An extension keeps it,
+    so every demo of one file places the camera in the same spot."""
+    from pathlib import Path
+
+    from synih.data.hdf5 import open_dataset
+
+    if not extend or not Path(out).exists():
+        return None
+    with open_dataset(out) as f:
+        return np.asarray(f.file["data"][f.demos[0]]["obs/agentview_extrinsic"][0], dtype=np.float64)
+
+
+def check_same_camera(T_file: np.ndarray, T_new: np.ndarray, out, where: str, tol_m: float = 0.01,
+                      tol_deg: float = 1.0) -> None:
+    """Refuse an extension whose calibration puts the fixed agent-view camera elsewhere than the file does."""
+    dt = float(np.linalg.norm(T_file[:3, 3] - T_new[:3, 3]))
+    cos = (np.trace(T_file[:3, :3].T @ T_new[:3, :3]) - 1.0) / 2.0
+    deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    if dt > tol_m or deg > tol_deg:
+        raise ValueError(f"{where}: places the agent-view camera {dt * 100:.1f} cm / {deg:.1f} deg from where {out}"
+                         f" has it (at most {tol_m * 100:g} cm / {tol_deg:g} deg); a different calibration? import into"
+                         " a new file")
+
+
 def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray, qpos: np.ndarray | None,
                  K_av: np.ndarray, K_ih: np.ndarray, calib: Calibration, T_w_av: np.ndarray | None,
                  pos_scale: float, source: str, frame_labels, attrs: dict) -> tuple[Episode, np.ndarray]:

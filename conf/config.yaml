@@ -55,6 +55,7 @@ policy:              # the policy architecture (PolicyConfig) + its training; pa
     checkpoint_every: 5000
     val_every: 2000
     log_every: 100
+    synth_ih_prob: 0.0  # > 0 (beyond the paper; set results.arm): swap a window's in-hand images for the synthesizer's with this probability
 
 eval:
   num_seeds: 50       # seeds seed_start.. (demonstrations use seeds >= 10_000_000)

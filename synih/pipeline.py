@@ -277,10 +277,24 @@ def av_only_cameras(cfg: DictConfig) -> tuple[str, ...]:
     return cameras
 
 
-def policy_spec(cfg: DictConfig, cameras: tuple[str, ...], data_fp: dict) -> dict:
-    return {"task": cfg.task.name, "data": data_fp, "cameras": list(cameras),
-            "backbone": _plain(cfg.backbone), "policy": _plain(cfg.policy), "pred_horizon": cfg.task.pred_horizon,
+def synth_ih_prob(cfg: DictConfig, cameras: tuple[str, ...]) -> float:
+    """``policy.train.synth_ih_prob`` where the policy reads the in-hand camera (else 0)."""
+    from synih import keys
+
+    return float(cfg.policy.train.get("synth_ih_prob") or 0.0) if keys.EYE_IN_HAND in cameras else 0.0
+
+
+def policy_spec(cfg: DictConfig, cameras: tuple[str, ...], data_fp: dict, synth: dict | None = None) -> dict:
+    """What a policy artifact's hash covers. ``synth``: the synthesizer whose in-hand views it
+    trained on (synth_ih_prob > 0); the setting at its default 0 leaves the hash as it was."""
+    policy = _plain(cfg.policy)
+    policy["train"].pop("synth_ih_prob", None)
+    spec = {"task": cfg.task.name, "data": data_fp, "cameras": list(cameras),
+            "backbone": _plain(cfg.backbone), "policy": policy, "pred_horizon": cfg.task.pred_horizon,
             "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
+    if synth:
+        spec["synth_ih"] = synth
+    return spec
 
 
 def policy_configs(cfg: DictConfig, cameras: tuple[str, ...] | None = None):
@@ -296,7 +310,8 @@ def policy_configs(cfg: DictConfig, cameras: tuple[str, ...] | None = None):
     policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
                                 image_size=hw, pred_horizon=int(cfg.task.pred_horizon),
                                 cameras=tuple(cameras or cfg.views.policy_cameras))
-    trainer_cfg = dataclass_from(TrainerConfig, cfg.policy.train, "policy.train", device=resolve_device(cfg.device))
+    train = {k: v for k, v in _plain(cfg.policy.train).items() if k != "synth_ih_prob"}
+    trainer_cfg = dataclass_from(TrainerConfig, train, "policy.train", device=resolve_device(cfg.device))
     return policy_cfg, trainer_cfg
 
 
@@ -310,16 +325,32 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
     cameras = tuple(cameras or cfg.views.policy_cameras)
     reads = "+".join(cameras)
     buffer, fp = _buffer(cfg)
-    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, cameras, fp))
+    prob, synth, synth_frames = synth_ih_prob(cfg, cameras), None, None
+    if prob > 0:  # trained on the synthesizer's in-hand views too (an arm beyond the paper)
+        from synih.artifacts import config_hash
+
+        nvs_dir = synthesizer_dir(cfg)
+        sampler = dict(_plain(cfg.nvs.sampler) or {})
+        synth = {"prob": prob, "nvs": nvs_dir.parent.name, "sampler": sampler}
+    art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, cameras, fp, synth))
     if art.done:
         print(f"[policy] reusing {art.dir} ({reads})")
         return art.dir / "policy"
     policy_cfg, trainer_cfg = policy_configs(cfg, cameras)
+    if synth is not None:
+        from synih.training.cotrain import synthesized_in_hand
 
-    train_logged(cfg, art, f"policy-{cfg.task.name}-{reads}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
+        kw = {k: v for k, v in synthesis_kwargs(sampler).items() if k != "compile"}
+        synth_frames = synthesized_in_hand(buffer, nvs_dir, kw, f"{synth['nvs']}-{config_hash(sampler)}",
+                                           device=resolve_device(cfg.device))
+        print(f"[policy] {synth_frames.shape[0]} synthesized in-hand training frames from {nvs_dir}")
+
+    label = reads + (f"-synth{prob:g}" if synth else "")
+    train_logged(cfg, art, f"policy-{cfg.task.name}-{label}-{cfg.backbone.name}", trainer_cfg.num_steps, "policy",
                  lambda d, logger: train_policy(buffer, policy_cfg, trainer_cfg, d, logger=logger,
-                                                batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed)),
-                 f"[policy] trained {reads} {cfg.backbone.name} on {cfg.task.name}")
+                                                batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed),
+                                                synth_in_hand=synth_frames, synth_prob=prob),
+                 f"[policy] trained {label} {cfg.backbone.name} on {cfg.task.name}")
     return art.dir / "policy"
 
 
@@ -553,6 +584,8 @@ def check_config(cfg: DictConfig) -> None:
     _setting(cfg, "collect.val_ratio", float, 0.0, 0.9)
     _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
+    if cfg.policy.train.get("synth_ih_prob") is not None:
+        _setting(cfg, "policy.train.synth_ih_prob", float, 0.0, 1.0)
     if cfg.views.get("in_hand_source") not in IN_HAND_SOURCES:
         raise ValueError(f"config views.in_hand_source={cfg.views.get('in_hand_source')!r}: expected one of {IN_HAND_SOURCES}")
     policy_configs(cfg)

@@ -51,6 +51,7 @@ BAD_SETTINGS = [  # override -> the one line that names it
     ("collect.num_demos=abc", "config collect.num_demos='abc': expected an integer >= 1"),
     ("collect.num_demos=0", "config collect.num_demos=0: expected an integer >= 1"),
     ("threads=0", "config threads=0: expected an integer >= 1 (or null)"),
+    ("policy.train.synth_ih_prob=1.5", "config policy.train.synth_ih_prob=1.5: expected a number >= 0.0 and <= 1.0"),
     ("threads=-1", "config threads=-1: expected an integer >= 1 (or null)"),
     ("device=cuda:7", "config device='cuda:7': no such CUDA device on this machine"),
     ("device=tpu", "config device='tpu': expected auto, cpu, cuda or cuda:N"),

@@ -415,6 +415,30 @@ def test_buffer_is_cached_and_rebuilt_when_the_source_changes(demos, tmp_path):
     assert b2.episodes("valid").shape[0] == 2 and b2.episodes("train").shape[0] == 1
 
 
+def test_policy_windows_swap_whole_in_hand_windows_for_synthesized_frames(buffer):
+    from synih.data.buffer import ImageSwap
+
+    frames = buffer.frames("train")
+    n = frames.batch_size[0]
+    synth = 255 - frames.get(keys.IH_IMAGE).as_subclass(torch.Tensor)  # one "synthesized" image per frame
+    kw = dict(obs_horizon=2, pred_horizon=8, action_horizon=4)
+    w = torch.arange(0, len(buffer.policy_windows("train", **kw)), 7)
+    real = buffer.policy_windows("train", **kw).window(w)
+    for prob in (0.0, 0.5, 1.0):
+        gen = torch.Generator().manual_seed(3)
+        out = buffer.policy_windows("train", swap=ImageSwap(keys.IH_IMAGE, synth, prob, gen), **kw).window(w)
+        swapped = (out[keys.IH_IMAGE] != real[keys.IH_IMAGE]).flatten(1).any(-1)
+        whole = (out[keys.IH_IMAGE] == 255 - real[keys.IH_IMAGE]).flatten(1).all(-1)
+        assert torch.equal(swapped, whole)  # a window is swapped entirely or not at all
+        assert int(swapped.sum()) == {0.0: 0, 1.0: len(w)}.get(prob, int(swapped.sum()))
+        assert torch.equal(out[keys.AV_IMAGE], real[keys.AV_IMAGE]) and torch.equal(out[keys.ACTION], real[keys.ACTION])
+    assert 0 < int(swapped.sum()) or prob == 1.0
+    with pytest.raises(ValueError, match="expected"):
+        buffer.policy_windows("train", swap=ImageSwap(keys.IH_IMAGE, synth[: n - 1], 1.0), **kw)
+    with pytest.raises(ValueError, match="prob=1.5"):
+        ImageSwap(keys.IH_IMAGE, synth, 1.5)
+
+
 def test_policy_windows_pad_at_episode_start_and_end(demos, buffer):
     O, P, A = 2, 16, 8  # noqa: E741  (obs / pred / action horizons, as in the docstring's formula)
     pw = buffer.policy_windows("train", batch_size=5, obs_horizon=O, pred_horizon=P, action_horizon=A)

@@ -114,3 +114,26 @@ def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(
     weights = [load_file(find(root / "artifacts", "policy", cameras=["agentview"])[0] / "policy" / "model.safetensors")
                for root in (tmp_path / "shared", tmp_path / "alone")]
     assert weights[0].keys() == weights[1].keys() and all((weights[0][k] == weights[1][k]).all() for k in weights[0])
+
+
+@pytest.mark.slow
+def test_policy_trained_on_synthesized_in_hand_views_is_an_artifact_of_its_own(tmp_path):
+    """policy.train.synth_ih_prob > 0: the synthesizer renders every training frame once (cached
+    beside the buffer), the dual-view policy trains on them and gets its own hash; the AV-only
+    policy and the synthesizer are shared with the paper's run; 0 leaves hashes unchanged."""
+    data = f"data.root={tmp_path / 'data'}"
+    base = _train(data, "views=av_gtih", f"hydra.run.dir={tmp_path / 'run0'}")
+    assert "[policy] trained agentview+robot0_eye_in_hand fmp" in base
+    out = _train(data, "views=av_synih", "policy.train.synth_ih_prob=1.0", "results.arm=cotrain",
+                 f"hydra.run.dir={tmp_path / 'run1'}")
+    assert "synthesized in-hand training frames" in out and "[policy] trained agentview+robot0_eye_in_hand-synth1 fmp" in out
+    synth = list((tmp_path / "data").glob("lift/demos.buffer/synth/*/train/meta.json"))
+    assert len(synth) == 1
+    from synih.artifacts import find
+
+    policies = find(tmp_path / "data" / "artifacts", "policy", cameras=["agentview", "robot0_eye_in_hand"])
+    assert len(policies) == 2  # the paper's dual-view policy and the co-trained one
+    again = _train(data, "views=av_gtih", "policy.train.synth_ih_prob=0.0", f"hydra.run.dir={tmp_path / 'run2'}")
+    assert "[policy] trained" not in again and "[nvs] trained" not in again  # 0 is the default: the paper's policy
+    res = json.loads((tmp_path / "run1" / "results.json").read_text())
+    assert res["views"] == "av_synih" and res["errors"] == []

@@ -21,6 +21,7 @@ import json
 import os
 import shutil
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -201,10 +202,10 @@ class DemoBuffer:
 
     def policy_windows(self, split: str = "train", batch_size: int = 64, obs_horizon: int = 2,
                        pred_horizon: int = 16, action_horizon: int = 8, obs_keys=POLICY_OBS_KEYS,
-                       generator=None) -> "PolicyWindows":
+                       generator=None, swap: "ImageSwap | None" = None) -> "PolicyWindows":
         """Window sampler for the policy (see :class:`PolicyWindows`)."""
         sampler = WindowSampler(self.episodes(split), obs_horizon, pred_horizon, action_horizon)
-        return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator)
+        return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator, swap)
 
 
 class WindowSampler(Sampler):
@@ -268,6 +269,21 @@ class WindowSampler(Sampler):
         pass
 
 
+@dataclass
+class ImageSwap:
+    """Replace a window's ``key`` images by ``frames`` (uint8 [N, 3, H, W], one per buffer frame of
+    the split) with probability ``prob`` per window, drawn from ``generator``."""
+
+    key: object
+    frames: torch.Tensor
+    prob: float
+    generator: torch.Generator | None = None
+
+    def __post_init__(self):
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"ImageSwap prob={self.prob}: expected 0 <= prob <= 1")
+
+
 class PolicyWindows:
     """Policy batches from memmap frames: TensorDict [B] with each of ``obs_keys`` as
     [B, obs_horizon, ...] (images uint8 CHW), ``keys.ACTION`` [B, pred_horizon, A], and
@@ -279,10 +295,16 @@ class PolicyWindows:
     """
 
     def __init__(self, frames: TensorDict, sampler: WindowSampler, batch_size: int = 64,
-                 obs_keys=POLICY_OBS_KEYS, generator: torch.Generator | None = None):
+                 obs_keys=POLICY_OBS_KEYS, generator: torch.Generator | None = None, swap: ImageSwap | None = None):
         missing = [k for k in obs_keys if k not in frames.keys(include_nested=True)]
         if missing:
             raise KeyError(f"PolicyWindows: obs keys {missing} not in the buffer")
+        if swap is not None:
+            want = (frames.batch_size[0], *frames.get(swap.key).shape[1:])
+            if swap.key not in obs_keys or tuple(swap.frames.shape) != want:
+                raise ValueError(f"PolicyWindows: swap frames for {swap.key} are {tuple(swap.frames.shape)}, expected"
+                                 f" {want} (one per frame of the split) and the key among the obs keys")
+        self.swap = swap
         if batch_size < 1:
             raise ValueError(f"batch_size={batch_size}: expected >= 1")
         self.frames, self.sampler, self.batch_size = frames, sampler, batch_size
@@ -303,6 +325,12 @@ class PolicyWindows:
         for k in self.obs_keys:
             x = self.frames.get(k)[flat]
             out.set(k, x.reshape(b, self.sampler.obs_horizon, *x.shape[1:]))
+        if self.swap is not None and self.swap.prob > 0:
+            pick = torch.rand(b, generator=self.swap.generator) < self.swap.prob
+            if pick.any():
+                x = out.get(self.swap.key).as_subclass(torch.Tensor).clone()
+                x[pick] = self.swap.frames[obs_idx[pick].reshape(-1)].reshape(int(pick.sum()), *x.shape[1:])
+                out.set(self.swap.key, x)
         out.set(keys.ACTION, self.frames.get(keys.ACTION)[index.reshape(-1)].reshape(b, index.shape[1], -1))
         cur = obs_idx[:, -1]
         out.set(schema.EPISODE, self.frames.get(schema.EPISODE)[cur].as_subclass(torch.Tensor))

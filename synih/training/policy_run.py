@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from synih import keys
-from synih.data.buffer import DemoBuffer
+from synih.data.buffer import DemoBuffer, ImageSwap
 from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 from synih.training.policy_trainer import Logger, PolicyTrainer, TrainerConfig
 
@@ -51,6 +51,8 @@ def train_policy(
     *,
     batch_size: int = 64,
     seed: int = 0,
+    synth_in_hand: torch.Tensor | None = None,
+    synth_prob: float = 0.0,
 ) -> Path:
     """Train (or resume, or just return) the policy of ``policy_cfg`` (its ``cameras`` are the
     images it reads) and return its EMA policy dir. Batches: ``buffer.policy_windows`` with
@@ -58,7 +60,9 @@ def train_policy(
     resumed run does not replay the batches it already saw. Validation: ``NUM_VAL_BATCHES``
     fixed batches of the valid split, if there is one. ``batch_size`` is an argument because
     ``TrainerConfig`` has none (the trainer consumes any iterable of batches). ``seed`` also
-    seeds the weight init (global torch RNG). Returns ``run_dir / "policy"`` (``load_policy``).
+    seeds the weight init (global torch RNG). ``synth_in_hand`` (uint8 [N_train, 3, H, W], see
+    :mod:`synih.training.cotrain`) replaces a training window's in-hand images with probability
+    ``synth_prob`` (validation keeps the real ones). Returns ``run_dir / "policy"`` (``load_policy``).
     """
     if batch_size < 1:
         raise ValueError(f"train_policy batch_size={batch_size}: expected >= 1")
@@ -72,7 +76,14 @@ def train_policy(
                      action_horizon=config.n_action_steps, obs_keys=obs_keys)  # fmt: skip
     if trainer.step < trainer_cfg.num_steps:
         gen = torch.Generator().manual_seed(seed * 1_000_003 + trainer.step)
-        train = buffer.policy_windows("train", batch_size=batch_size, generator=gen, **window_kw)
+        swap = None
+        if synth_prob > 0:
+            if keys.IH_IMAGE not in config.image_keys or synth_in_hand is None:
+                raise ValueError(f"train_policy synth_prob={synth_prob}: needs a policy reading the in-hand camera"
+                                 f" (cameras {config.cameras}) and synth_in_hand frames")
+            swap = ImageSwap(keys.IH_IMAGE, synth_in_hand, synth_prob,
+                             torch.Generator().manual_seed(seed * 1_000_033 + trainer.step + 1))
+        train = buffer.policy_windows("train", batch_size=batch_size, generator=gen, swap=swap, **window_kw)
         val = None
         if "valid" in buffer.splits:
             val_windows = buffer.policy_windows("valid", batch_size=batch_size,

@@ -79,6 +79,32 @@ def test_bad_pose_or_fovy_is_refused_before_synthesis(edit, message):
     assert str(e.value).startswith(message) and "\n" not in str(e.value)
 
 
+def test_module_noise_per_frame_does_not_depend_on_the_batch_or_the_calls_before():
+    """Each frame's sampling noise is seeded by the frame itself: alone, batched with others, or
+    after other calls, a frame gets the same synthesis; another seed or another frame differ."""
+    from tensordict import TensorDict
+
+    from synih.modules.nvs import NVSModule
+
+    av, _, T, fovy = _batch(3)
+
+    def run(module, idx):
+        td = TensorDict({keys.AV_IMAGE: av[idx], keys.T_AV_IH: T[idx], keys.fovy_key(keys.AGENTVIEW): fovy[idx]},
+                        batch_size=[len(idx)])
+        return module(td).get(keys.IH_IMAGE)
+
+    module = NVSModule(_tiny(), num_steps=2, guidance_scale=1.0, eta=1.0)
+    together = run(module, [0, 1, 2])
+    alone = torch.cat([run(module, [i]) for i in (2, 1, 0)][::-1])
+    assert torch.equal(together, alone)
+    assert not torch.equal(together[0], together[1])
+    other_seed = run(NVSModule(_tiny(), num_steps=2, guidance_scale=1.0, eta=1.0, seed=1), [0, 1, 2])
+    assert not torch.equal(other_seed, together)
+    stream = NVSModule(_tiny(), num_steps=2, guidance_scale=1.0, eta=1.0, per_frame_noise=False)
+    first, second = run(stream, [0]), run(stream, [0])
+    assert not torch.equal(first, second)  # one noise stream: the call order matters
+
+
 def test_paper_size_forward_on_meta_device():
     """zeronvs preset: the tensor counts of the released checkpoint and the 256 px / 32x32x4 shapes."""
     with torch.device("meta"):
@@ -443,10 +469,16 @@ def test_nvs_module_on_leading_dims_is_deterministic():
     assert module.out_keys == [keys.IH_IMAGE]
     out = module(td).get(keys.IH_IMAGE)
     assert out.shape == (2, 3, 3, 20, 24) and out.dtype == torch.uint8
-    direct = model.sample(av, T, fovy, num_steps=2, generator=torch.Generator().manual_seed(3), out_hw=(20, 24))
-    assert torch.equal(out.reshape(6, 3, 20, 24), direct)
-    module.reset_seed(3)
+    from synih.modules.nvs import frame_generators
+
+    direct = model.sample(av, T, fovy, num_steps=2, generator=frame_generators(3, av, T, fovy.reshape(6)), out_hw=(20, 24))
+    assert torch.equal(out.reshape(6, 3, 20, 24), direct)  # each frame's noise from its own seeded generator
     assert torch.equal(module(td.clone()).get(keys.IH_IMAGE), out)
+    stream = NVSModule(model, num_steps=2, seed=3, out_hw=(20, 24), per_frame_noise=False)
+    direct = model.sample(av, T, fovy, num_steps=2, generator=torch.Generator().manual_seed(3), out_hw=(20, 24))
+    assert torch.equal(stream(td.clone()).get(keys.IH_IMAGE).reshape(6, 3, 20, 24), direct)
+    stream.reset_seed(3)
+    assert torch.equal(stream(td.clone()).get(keys.IH_IMAGE).reshape(6, 3, 20, 24), direct)
     with pytest.raises(KeyError, match="lacks"):
         module(TensorDict({keys.AV_IMAGE: av}, batch_size=[6]))
 

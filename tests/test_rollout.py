@@ -40,6 +40,19 @@ def env_config(views: str = "av_gtih") -> EnvConfig:
     return EnvConfig("Lift", image_size=32, render_cameras=cams, horizon=400, seed=0)
 
 
+def tiny_diffusion():
+    """A stochastic synthesizer (2 DDIM steps, eta 1): its output depends on its sampling noise."""
+    from zeronvs_fixture import tiny_config
+
+    from synih.modules.nvs import NVSConfig, NVSModel, NVSModule
+    from synih.transforms import SynthesizeInHand
+
+    torch.manual_seed(0)
+    cfg = NVSConfig(**{**tiny_config().to_dict(), "latent": "pixel", "image_size": 16, "unet_channels": (32, 64),
+                       "unet_attention": (False, True)})
+    return SynthesizeInHand(NVSModule(NVSModel(cfg), num_steps=2, guidance_scale=1.0, eta=1.0))
+
+
 def tiny_regressor():
     """A deterministic synthesizer (objective regression): its output is a function of its input."""
     from zeronvs_fixture import tiny_config
@@ -256,7 +269,7 @@ def test_trial_queue_gives_every_trial_the_outcome_it_has_alone(views):
     finished or idle workers are not synthesized."""
     policy = tiny_policy(views)
     cfg = env_config() if views == "av_gtih" else EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,))
-    factory = tiny_regressor if views == "av_synih" else None
+    factory = tiny_diffusion if views == "av_synih" else None  # stochastic: its noise must not depend on batching
     seeds = [0, 1, 2, 3, 4]
     queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift,
                              in_hand_transform_factory=factory)

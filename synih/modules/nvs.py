@@ -251,7 +251,27 @@ def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
 
 
 def _randn(shape, generator, like: torch.Tensor) -> torch.Tensor:
+    """Gaussian noise of ``shape``; ``generator``: one, or a list with one per batch row."""
+    if isinstance(generator, list):
+        return torch.cat([torch.randn((1, *shape[1:]), generator=g, device=like.device, dtype=like.dtype)
+                          for g in generator])
     return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
+
+
+def frame_generators(seed: int, *inputs: torch.Tensor) -> list[torch.Generator]:
+    """One generator per row of the [B, ...] ``inputs``, seeded by ``seed`` and the row's bytes:
+    a frame's sampling noise depends on that frame alone, not on what it is batched with or when."""
+    import hashlib
+
+    cpu = [t.detach().to("cpu").contiguous() for t in inputs]
+    device = inputs[0].device
+    gens = []
+    for i in range(cpu[0].shape[0]):
+        h = hashlib.blake2b(str(seed).encode(), digest_size=8)
+        for t in cpu:
+            h.update(t[i].numpy().tobytes())
+        gens.append(torch.Generator(device).manual_seed(int.from_bytes(h.digest(), "little") & (2**63 - 1)))
+    return gens
 
 
 class NVSModel(nn.Module):
@@ -550,7 +570,10 @@ class NVSModule(TensorDictModuleBase):
     keys.fovy_key(keys.AGENTVIEW) ([..., 1] radians); writes keys.IH_IMAGE (uint8
     [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims (flattened
     into one model batch). Runs under no_grad on the model's device; outputs go back to the
-    input's device. ``seed`` fixes the sampling noise stream.
+    input's device. ``seed`` fixes the sampling noise: with ``per_frame_noise`` (default) each
+    frame's noise comes from a generator seeded by ``seed`` and that frame's inputs, so its
+    synthesis does not depend on the batch it is in or on the calls before (an evaluation's
+    result does not depend on how many env workers share a query); otherwise one noise stream.
 
     Speed settings (each validated here, resolved on the device the model runs on):
     ``guidance_steps``: CFG only on the first k steps / a fraction (``NVSModel.guided_steps``).
@@ -579,6 +602,7 @@ class NVSModule(TensorDictModuleBase):
         amp_tolerance_db: float = 35.0,
         attention: str = "sdpa",
         compile: bool | str = False,
+        per_frame_noise: bool = True,
         in_keys=(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)),
         out_key=keys.IH_IMAGE,
     ):
@@ -598,7 +622,7 @@ class NVSModule(TensorDictModuleBase):
         self.sample_kwargs = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta,
                                   guidance_steps=guidance_steps)
         self.out_hw = None if out_hw is None else tuple(int(v) for v in out_hw)
-        self.seed = seed
+        self.seed, self.per_frame_noise = seed, bool(per_frame_noise)
         self.amp_dtype = self.AMP_DTYPES[amp] if amp in self.AMP_DTYPES else amp_dtype
         self._amp_auto, self.amp_tolerance_db, self.amp_check = amp == "auto", float(amp_tolerance_db), None
         self._generator = None
@@ -681,7 +705,8 @@ class NVSModule(TensorDictModuleBase):
         img, pose, fov = img.reshape(n, *img.shape[-3:]).to(dev), pose.reshape(n, 4, 4).to(dev), fov.reshape(n).to(dev)
         if self._amp_auto:
             self._resolve_auto_amp(img, pose, fov)
-        out = self._sample(img, pose, fov, self._gen(), self.amp_dtype)
+        gen = frame_generators(self.seed, img, pose, fov) if self.per_frame_noise and self.seed is not None else self._gen()
+        out = self._sample(img, pose, fov, gen, self.amp_dtype)
         tensordict.set(self.out_keys[0], out.reshape(*lead, *out.shape[-3:]).to(out_dev))
         return tensordict
 

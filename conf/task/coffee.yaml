@@ -2,6 +2,6 @@ name: coffee
 env_name: Coffee
 pred_horizon: 32
 cpu:
-  num_demos: 100      # expert episodes: 207-234 steps (first 2 measured)
+  num_demos: 100      # expert episodes: 168-267 steps (median 198)
   policy_steps: 6000  # 3x Lift's: grasp the pod, insert it, close the lid
-  max_steps: 350      # 1.5x the longest expert episode
+  max_steps: 400      # 1.5x the longest expert episode

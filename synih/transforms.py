@@ -24,7 +24,7 @@ from torchrl.envs.transforms import ModuleTransform, Transform
 
 from synih import keys
 from synih.geometry import make_se3
-from synih.modules.nvs import NVSModule
+from synih.modules.nvs import NVSModule, frame_signatures
 
 
 class SynthesizeInHand(ModuleTransform):
@@ -50,7 +50,7 @@ class SynthesizeInHand(ModuleTransform):
         av, pose, fov = (next_tensordict.get(k) for k in self.module.in_keys)
         lead = av.shape[:-3]
         av, pose, fov = av.reshape(-1, *av.shape[-3:]), pose.reshape(-1, 4, 4), fov.reshape(lead.numel(), -1)
-        signatures = self.signatures(av, pose, fov)
+        signatures = frame_signatures(av, pose, fov)
         # A batched env's partial step leaves all-zero rows for the workers it did not step
         # (finished or idle): no camera there, nothing to synthesize; they get a zero image.
         placeholder = (pose[:, 3, 3] == 0).tolist()
@@ -78,11 +78,6 @@ class SynthesizeInHand(ModuleTransform):
         self.served += len(signatures) - sum(placeholder)
         return next_tensordict
 
-    @staticmethod
-    def signatures(*inputs: torch.Tensor) -> list[bytes]:
-        """One key per frame (row of the [N, ...] inputs): its inputs' bytes, equal only for equal inputs."""
-        cpu = [t.detach().cpu().contiguous() for t in inputs]
-        return [b"".join(t[i].numpy().tobytes() for t in cpu) for i in range(len(cpu[0]))]
 
     def _add_spec(self, observation_spec: Composite) -> Composite:
         av_key, pose_key, fov_key = self.module.in_keys

@@ -424,15 +424,16 @@ def test_policy_windows_swap_whole_in_hand_windows_for_synthesized_frames(buffer
     kw = dict(obs_horizon=2, pred_horizon=8, action_horizon=4)
     w = torch.arange(0, len(buffer.policy_windows("train", **kw)), 7)
     real = buffer.policy_windows("train", **kw).window(w)
+    count = {}
     for prob in (0.0, 0.5, 1.0):
         gen = torch.Generator().manual_seed(3)
         out = buffer.policy_windows("train", swap=ImageSwap(keys.IH_IMAGE, synth, prob, gen), **kw).window(w)
         swapped = (out[keys.IH_IMAGE] != real[keys.IH_IMAGE]).flatten(1).any(-1)
         whole = (out[keys.IH_IMAGE] == 255 - real[keys.IH_IMAGE]).flatten(1).all(-1)
         assert torch.equal(swapped, whole)  # a window is swapped entirely or not at all
-        assert int(swapped.sum()) == {0.0: 0, 1.0: len(w)}.get(prob, int(swapped.sum()))
         assert torch.equal(out[keys.AV_IMAGE], real[keys.AV_IMAGE]) and torch.equal(out[keys.ACTION], real[keys.ACTION])
-    assert 0 < int(swapped.sum()) or prob == 1.0
+        count[prob] = int(swapped.sum())
+    assert count[0.0] == 0 and count[1.0] == len(w) and 0 < count[0.5] < len(w), count
     with pytest.raises(ValueError, match="expected"):
         buffer.policy_windows("train", swap=ImageSwap(keys.IH_IMAGE, synth[: n - 1], 1.0), **kw)
     with pytest.raises(ValueError, match="prob=1.5"):

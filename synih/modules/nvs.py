@@ -258,19 +258,21 @@ def _randn(shape, generator, like: torch.Tensor) -> torch.Tensor:
     return torch.randn(shape, generator=generator, device=like.device, dtype=like.dtype)
 
 
+def frame_signatures(*inputs: torch.Tensor) -> list[bytes]:
+    """One key per frame (row of the [B, ...] ``inputs``): its inputs' bytes, equal only for equal inputs."""
+    cpu = [t.detach().to("cpu").contiguous() for t in inputs]
+    return [b"".join(t[i].numpy().tobytes() for t in cpu) for i in range(len(cpu[0]))]
+
+
 def frame_generators(seed: int, *inputs: torch.Tensor) -> list[torch.Generator]:
     """One generator per row of the [B, ...] ``inputs``, seeded by ``seed`` and the row's bytes:
     a frame's sampling noise depends on that frame alone, not on what it is batched with or when."""
     import hashlib
 
-    cpu = [t.detach().to("cpu").contiguous() for t in inputs]
-    device = inputs[0].device
     gens = []
-    for i in range(cpu[0].shape[0]):
-        h = hashlib.blake2b(str(seed).encode(), digest_size=8)
-        for t in cpu:
-            h.update(t[i].numpy().tobytes())
-        gens.append(torch.Generator(device).manual_seed(int.from_bytes(h.digest(), "little") & (2**63 - 1)))
+    for sig in frame_signatures(*inputs):
+        digest = hashlib.blake2b(str(seed).encode() + sig, digest_size=8).digest()
+        gens.append(torch.Generator(inputs[0].device).manual_seed(int.from_bytes(digest, "little") & (2**63 - 1)))
     return gens
 
 

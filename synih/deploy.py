@@ -7,14 +7,14 @@ T_gripper->IH from the gripper pose and the :class:`CameraRig`, and, like the ev
 ``MultiAction``, queries NVS -> policy once every ``n_action_steps`` steps and sends one action of
 the chunk per step. NVS runs only on the frames the next query reads (the last ``obs_horizon``
 before it). A :class:`RateLimiter` holds the loop to ``rate_hz``; late steps are counted as
-overruns. Every step goes to an HDF5 file (:class:`DeployLog`, flushed per step, so a crash
-leaves a readable file); every exit path (end, ``done``, exception, Ctrl-C) closes the robot and
+overruns. Every step goes to a log folder (:class:`synih.deploy_log.DeployLog`: chunks committed
+by rename, so even a killed run leaves a readable log); every exit path (end, ``done``, exception, Ctrl-C) closes the robot and
 the log. Ctrl-C ends the run normally; an exception is re-raised after the cleanup.
 
 CLI::
 
-    python -m synih.deploy run --policy DIR --nvs DIR --robot sim --task lift --steps 200 --log run.h5
-    python -m synih.deploy replay run.h5 [--frames frames.png]
+    python -m synih.deploy run --policy DIR --nvs DIR --robot sim --task lift --steps 200 --log runs/lift-1
+    python -m synih.deploy replay runs/lift-1 [--frames frames.png]
 """
 
 from __future__ import annotations
@@ -28,15 +28,14 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
-import h5py
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from synih import keys
-from synih.files import atomic_path
+from synih.deploy_log import TIMINGS, DeployLog, summarize_log, write_frames
 from synih.images import resize_image
 from synih.modules.nvs import NVSModule
 from synih.modules.policy import VisuomotorPolicy
@@ -45,9 +44,7 @@ from synih.robot import CameraRig, Observation, Robot
 
 logger = logging.getLogger("synih.deploy")
 
-LOG_FORMAT = "synih-deploy-log/1"
 FOVY_AV = keys.fovy_key(keys.AGENTVIEW)
-TIMINGS = ("observe_ms", "nvs_ms", "policy_ms", "act_ms", "work_ms")
 
 
 # ------------------------------------------------------------------------------ rate
@@ -90,125 +87,6 @@ class RateLimiter:
         return slack
 
 
-# ------------------------------------------------------------------------------ log
-class DeployLog:
-    """Append-only HDF5 log, one row per control step.
-
-    Each row is a flat ``{name: array or scalar}`` (names may contain "/", i.e. HDF5 groups);
-    the first row fixes the datasets ([N, *shape], chunked per row, growing). After each row the
-    ``steps`` attribute is updated and the file flushed: a crashed process leaves a file whose
-    first ``steps`` rows are complete. ``meta`` (JSON) and the stop reason are file attributes.
-    """
-
-    def __init__(self, path, meta: dict):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.file = h5py.File(self.path, "w")
-        self.file.attrs["format"] = LOG_FORMAT
-        self.file.attrs["meta"] = json.dumps(meta)
-        self.file.attrs["steps"] = 0
-        self.file.attrs["stop_reason"] = "running"
-        self.file.flush()
-        self.steps = 0
-        self._names: tuple[str, ...] | None = None
-
-    def append(self, row: dict) -> None:
-        arrays = {k: np.asarray(v) for k, v in row.items()}
-        if self._names is None:
-            for k, a in arrays.items():
-                self.file.create_dataset(k, shape=(0, *a.shape), maxshape=(None, *a.shape), dtype=a.dtype, chunks=(1, *a.shape))
-            self._names = tuple(arrays)
-        elif set(arrays) != set(self._names):
-            diff = sorted(set(arrays) ^ set(self._names))
-            raise ValueError(f"DeployLog {self.path}: step {self.steps} has keys differing from the first step's: {diff}")
-        for k, a in arrays.items():
-            ds = self.file[k]
-            if a.shape != ds.shape[1:]:
-                raise ValueError(f"DeployLog {self.path}: {k!r} at step {self.steps} has shape {a.shape}, expected {ds.shape[1:]}")
-            ds.resize(self.steps + 1, axis=0)
-            ds[self.steps] = a
-        self.steps += 1
-        self.file.attrs["steps"] = self.steps
-        self.file.flush()
-
-    def close(self, stop_reason: str, final: dict | None = None) -> None:
-        if not self.file.id.valid:
-            return
-        self.file.attrs["stop_reason"] = stop_reason
-        self.file.attrs["final"] = json.dumps(final or {})
-        self.file.close()
-
-
-def _datasets(f: h5py.File) -> dict[str, h5py.Dataset]:
-    out = {}
-    f.visititems(lambda name, obj: out.__setitem__(name, obj) if isinstance(obj, h5py.Dataset) else None)
-    return out
-
-
-def _open_log(path) -> h5py.File:
-    path = Path(path)
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path}: cannot be read as an HDF5 deployment log ({str(e).splitlines()[0]})") from None
-    if f.attrs.get("format") != LOG_FORMAT:
-        f.close()
-        raise ValueError(f"{path}: attr 'format' is {f.attrs.get('format')!r}, expected {LOG_FORMAT!r} (not a deployment log)")
-    return f
-
-
-def replay(path) -> Iterator[dict[str, np.ndarray]]:
-    """The logged steps in order, each ``{name: value}`` (the names :class:`DeployLoop` writes:
-    ``obs/agentview_image`` uint8 [H, W, 3], ``synth/robot0_eye_in_hand_image``, ``action`` [A],
-    ``pose/T_av_ih`` [4, 4], ``timing/*_ms``, ...). Only complete steps (``steps`` attr)."""
-    with _open_log(path) as f:
-        datasets = _datasets(f)
-        for i in range(int(f.attrs["steps"])):
-            yield {k: ds[i] for k, ds in datasets.items()}
-
-
-def read_meta(path) -> dict:
-    """{"meta", "steps", "stop_reason", "final", "shapes"} of a log."""
-    with _open_log(path) as f:
-        return {"meta": json.loads(f.attrs["meta"]), "steps": int(f.attrs["steps"]), "stop_reason": str(f.attrs["stop_reason"]),
-                "final": json.loads(f.attrs.get("final", "{}")), "shapes": {k: tuple(d.shape[1:]) for k, d in _datasets(f).items()}}
-
-
-def summarize_log(path) -> dict:
-    """Counts and mean timings of a log (what ``python -m synih.deploy replay`` prints)."""
-    info = read_meta(path)
-    n = info["steps"]
-    with _open_log(path) as f:
-        get = lambda k: f[k][:n] if k in f else np.zeros(0)  # noqa: E731
-        timings = {k: float(np.mean(get(f"timing/{k}"))) if n else float("nan") for k in TIMINGS}
-        return {"steps": n, "queries": int(get("queried").sum()), "synthesized": int(get("synth/valid").sum()),
-                "overruns": int(get("timing/overrun").sum()), "stop_reason": info["stop_reason"], "final": info["final"],
-                "mean_ms": timings, "shapes": info["shapes"]}
-
-
-def write_frames(log_path, out_png, every: int = 1, max_columns: int = 16) -> Path:
-    """PNG grid of a log: columns are steps (every ``every``-th, at most ``max_columns``), rows
-    the agent view, the synthesized in-hand view (black where not synthesized) and, if logged,
-    the real in-hand view. Written atomically."""
-    from PIL import Image
-
-    if every < 1 or max_columns < 1:
-        raise ValueError(f"write_frames: every={every}, max_columns={max_columns}: expected >= 1")
-    rows_keys = ["obs/agentview_image", "synth/robot0_eye_in_hand_image", "obs/robot0_eye_in_hand_image"]
-    with _open_log(log_path) as f:
-        n = int(f.attrs["steps"])
-        if n == 0:
-            raise ValueError(f"{log_path}: the log has no steps")
-        idx = list(range(0, n, every))[:max_columns]
-        rows = [np.concatenate([f[k][i] for i in idx], axis=1) for k in rows_keys if k in f]
-    width = max(r.shape[1] for r in rows)
-    grid = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
-    out = Path(out_png)
-    with atomic_path(out) as tmp:
-        Image.fromarray(grid).save(tmp)
-    return out
-
-
 # ------------------------------------------------------------------------------ loop
 @dataclass
 class DeploySummary:
@@ -235,7 +113,7 @@ class DeployLoop:
 
     def __init__(self, robot: Robot, policy: VisuomotorPolicy, rig: CameraRig, log_path, nvs: NVSModule | None = None, *,
                  rate_hz: float | None = 20.0, seed: int = 0, meta: dict | None = None,
-                 rate_limiter: RateLimiter | None = None):
+                 rate_limiter: RateLimiter | None = None, log_chunk: int = 10):
         if not isinstance(robot, Robot):
             raise TypeError(f"DeployLoop: robot {type(robot).__name__} lacks observe/act/close (the synih.robot.Robot protocol)")
         if not isinstance(policy, VisuomotorPolicy):
@@ -266,7 +144,7 @@ class DeployLoop:
         meta = {**(meta or {}), "policy": cfg.to_dict(), "nvs": None if nvs is None else nvs.model.config.to_dict(),
                 "rig": rig.to_dict(), "rate_hz": rate_hz if rate_limiter is None else 1.0 / rate_limiter.period, "seed": seed,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        self.log = DeployLog(log_path, meta)
+        self.log = DeployLog(log_path, meta, chunk_steps=log_chunk)
 
     # -------------------------------------------------------------------------- one step
     def observation_td(self, obs: Observation) -> TensorDict:
@@ -407,27 +285,24 @@ def rig_from_demos(calib_path, demos_path) -> CameraRig:
 
 
 # ------------------------------------------------------------------------------ CLI
-TASK_CONF = Path(__file__).resolve().parents[1] / "conf" / "task"
-
-
-def sim_env_name(task: str) -> str:
-    """robosuite env name of ``task``: a conf/task/<task>.yaml name (lift, can, ...) or an env name."""
+def sim_env_name(policy_dir, task: str | None = None) -> str:
+    """robosuite env name to deploy ``policy_dir`` on: ``task`` if given (an env name: Lift,
+    PickPlaceCan, ...), else the one the policy was trained on (``task.json`` beside its weights,
+    written by the training pipeline)."""
     from synih.envs.robosuite_env import TASKS
 
-    if task in TASKS:
+    if task is not None:
+        if task not in TASKS:
+            raise ValueError(f"--task {task!r}: expected a simulated env name, one of {list(TASKS)}")
         return task
-    path = TASK_CONF / f"{task}.yaml"
-    if not path.exists():
-        names = sorted(p.stem for p in TASK_CONF.glob("*.yaml"))
-        raise ValueError(f"--task {task!r}: no {path}; expected one of {names} or a robosuite env in {list(TASKS)}")
-    import yaml
-
-    conf = yaml.safe_load(path.read_text()) or {}
-    env_name = conf.get("task", conf).get("env_name")  # "# @package _global_" files nest under task:
-    if not env_name:
-        raise ValueError(f"--task {task!r}: {path} has no simulator (env_name is null): it is a real-robot task, "
+    record = Path(policy_dir) / "task.json"
+    if not record.exists():
+        raise ValueError(f"{record}: missing (the policy does not say which task it was trained on); pass --task, one of {list(TASKS)}")
+    info = json.loads(record.read_text())
+    if not info.get("env_name"):
+        raise ValueError(f"{record}: task {info.get('task')!r} has no simulator (env_name is null): it is a real-robot task, "
                          "deploy it with a Robot of your arm (docs/real_robot.md)")
-    return env_name
+    return str(info["env_name"])
 
 
 def _run(a) -> int:
@@ -445,10 +320,10 @@ def _run(a) -> int:
     nvs = None
     if a.nvs:
         nvs = NVSModule(load_nvs(a.nvs).to(device), num_steps=a.nvs_steps, seed=a.seed)
-    robot = SimRobot(EnvConfig(env_name=sim_env_name(a.task), image_size=h, horizon=a.steps, seed=a.seed),
+    robot = SimRobot(EnvConfig(env_name=sim_env_name(a.policy, a.task), image_size=h, horizon=a.steps, seed=a.seed),
                      render_in_hand=a.render_in_hand, seed=a.seed)
     try:
-        loop = DeployLoop(robot, policy, robot.rig, a.log, nvs, rate_hz=a.rate or None, seed=a.seed,
+        loop = DeployLoop(robot, policy, robot.rig, a.log, nvs, rate_hz=a.rate or None, seed=a.seed, log_chunk=a.log_chunk,
                           meta={"robot": "sim", "task": a.task, "policy_dir": str(a.policy), "nvs_dir": str(a.nvs or "")})
     except BaseException:
         robot.close()
@@ -480,9 +355,10 @@ def main(argv=None) -> int:
     r.add_argument("--nvs", type=Path, help="NVS model directory (load_nvs); needed by a dual-view policy")
     r.add_argument("--robot", default="sim", choices=["sim"], help="sim: SimRobot on our robosuite env "
                    "(a real arm: write a Robot, see docs/real_robot.md)")
-    r.add_argument("--task", default="lift", help="conf/task name or robosuite env name")
+    r.add_argument("--task", default=None, help="robosuite env name (default: the one the policy was trained on)")
     r.add_argument("--steps", type=int, default=200, help="control steps (the episode horizon)")
-    r.add_argument("--log", required=True, type=Path, help="HDF5 log to write")
+    r.add_argument("--log", required=True, type=Path, help="log folder to create (never overwritten)")
+    r.add_argument("--log-chunk", type=int, default=10, help="steps per committed log chunk (a kill loses at most this many)")
     r.add_argument("--rate", type=float, default=20.0, help="control rate in Hz (0: as fast as possible)")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--nvs-steps", type=int, default=None, help="NVS sampling steps (default: the model's config)")
@@ -506,5 +382,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["CameraRig", "DeployLog", "DeployLoop", "DeploySummary", "Observation", "RateLimiter", "Robot", "main",
-           "read_meta", "replay", "rig_from_demos", "sim_env_name", "summarize_log", "write_frames"]
+__all__ = ["DeployLoop", "DeploySummary", "RateLimiter", "main", "rig_from_demos", "sim_env_name"]

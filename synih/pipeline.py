@@ -335,7 +335,7 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
     art = Artifact(cfg.artifacts.root, "policy", policy_spec(cfg, cameras, fp, synth))
     if art.done:
         print(f"[policy] reusing {art.dir} ({reads})")
-        return art.dir / "policy"
+        return _record_task(cfg, art.dir / "policy")
     policy_cfg, trainer_cfg = policy_configs(cfg, cameras)
     if synth is not None:
         from synih.training.cotrain import synthesized_in_hand
@@ -352,7 +352,19 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
                                                 batch_size=int(cfg.policy.batch_size), seed=int(cfg.seed),
                                                 synth_in_hand=synth_frames, synth_prob=prob),
                  f"[policy] trained {label} {cfg.backbone.name} on {cfg.task.name}")
-    return art.dir / "policy"
+    return _record_task(cfg, art.dir / "policy")
+
+
+def _record_task(cfg: DictConfig, policy_dir: Path) -> Path:
+    """Write ``task.json`` (task name, robosuite env, robot) beside the policy's weights, so that
+    deployment knows where the policy acts without reading the training configs."""
+    from synih.files import write_json
+
+    record = {"task": cfg.task.name, "env_name": cfg.task.get("env_name"), "robot": cfg.task.get("robot")}
+    path = policy_dir / "task.json"
+    if not path.exists() or json.loads(path.read_text()) != record:
+        write_json(path, record)
+    return policy_dir
 
 
 # --------------------------------------------------------------------------------- eval

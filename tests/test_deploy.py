@@ -19,7 +19,8 @@ from tensordict import TensorDict
 from synih import keys
 from synih.data import schema
 from synih.data.hdf5 import DemoWriter, Episode
-from synih.deploy import DeployLoop, RateLimiter, main, read_meta, replay, rig_from_demos, summarize_log
+from synih.deploy import DeployLoop, RateLimiter, main, rig_from_demos
+from synih.deploy_log import read_meta, replay, summarize_log
 from synih.envs import EnvConfig, make_env
 from synih.envs.sim_robot import SimRobot
 from synih.modules.checkpoint import save_checkpoint
@@ -87,7 +88,7 @@ class FailingRobot:
 def test_loop_runs_av_synih_on_sim_robot_and_its_log_replays(tmp_path, models):
     policy, nvs_model = models
     robot = sim_robot(render_in_hand=True)
-    log_path = tmp_path / "run.h5"
+    log_path = tmp_path / "run"
     loop = DeployLoop(robot, policy, robot.rig, log_path, NVSModule(nvs_model, num_steps=1, seed=0), rate_hz=None,
                       meta={"task": "lift"})
     steps, env_T, env_av, states = 10, [], [], []
@@ -162,13 +163,13 @@ def test_loop_runs_av_synih_on_sim_robot_and_its_log_replays(tmp_path, models):
 def test_robot_exception_mid_run_closes_robot_and_leaves_a_readable_log(tmp_path, models):
     policy, nvs_model = models
     robot = FailingRobot(sim_robot(), fail_at=3, exc=RuntimeError("arm fault: joint 3 over torque"))
-    loop = DeployLoop(robot, policy, robot.robot.rig, tmp_path / "crash.h5", NVSModule(nvs_model, num_steps=1), rate_hz=None)
+    loop = DeployLoop(robot, policy, robot.robot.rig, tmp_path / "crash", NVSModule(nvs_model, num_steps=1), rate_hz=None)
     with pytest.raises(RuntimeError, match="over torque"):
         loop.run(20)
     assert robot.closes == 1 and robot.robot.closed
-    info = read_meta(tmp_path / "crash.h5")
+    info = read_meta(tmp_path / "crash")
     assert info["steps"] == 3 and info["stop_reason"] == "error: RuntimeError: arm fault: joint 3 over torque"
-    assert len(list(replay(tmp_path / "crash.h5"))) == 3
+    assert len(list(replay(tmp_path / "crash"))) == 3
 
 
 def test_rate_limiter_sleeps_to_the_period_and_counts_overruns():
@@ -201,21 +202,21 @@ def test_av_only_loop_sleeps_each_step_and_stops_cleanly_on_ctrl_c(tmp_path, mod
     robot = sim_robot()
     policy, nvs_model = models
     with pytest.raises(ValueError, match="nvs=None"):  # wiring errors come before anything is opened
-        DeployLoop(robot, policy, robot.rig, tmp_path / "x.h5")
+        DeployLoop(robot, policy, robot.rig, tmp_path / "x")
     with pytest.raises(ValueError, match="out_hw"):
-        DeployLoop(robot, policy, robot.rig, tmp_path / "x.h5", NVSModule(nvs_model, out_hw=(8, 8)))
+        DeployLoop(robot, policy, robot.rig, tmp_path / "x", NVSModule(nvs_model, out_hw=(8, 8)))
     with pytest.raises(ValueError, match="reads only"):
-        DeployLoop(robot, tiny_policy("av"), robot.rig, tmp_path / "x.h5", NVSModule(nvs_model))
+        DeployLoop(robot, tiny_policy("av"), robot.rig, tmp_path / "x", NVSModule(nvs_model))
     with pytest.raises(TypeError, match="Robot protocol"):
-        DeployLoop(object(), policy, robot.rig, tmp_path / "x.h5")
-    assert not (tmp_path / "x.h5").exists()
+        DeployLoop(object(), policy, robot.rig, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
     failing = FailingRobot(robot, fail_at=6, exc=KeyboardInterrupt())  # Ctrl-C while sending the 7th action
     av_policy = tiny_policy("av")
-    summary = DeployLoop(failing, av_policy, robot.rig, tmp_path / "av.h5", rate_limiter=rate).run(20)
+    summary = DeployLoop(failing, av_policy, robot.rig, tmp_path / "av", rate_limiter=rate).run(20)
     assert (summary.steps, summary.sleeps, summary.overruns, summary.synthesized) == (6, 6, 0, 0)
     np.testing.assert_allclose(slept, [0.1] * 6)
     assert summary.stop_reason == "interrupted" and failing.closes == 1 and robot.closed
-    info = read_meta(tmp_path / "av.h5")
+    info = read_meta(tmp_path / "av")
     assert info["stop_reason"] == "interrupted" and info["steps"] == 6 and info["meta"]["rate_hz"] == pytest.approx(10.0)
 
     # The same actions as the evaluation rollout (TorchRL env + CatFrames + MultiAction) from the
@@ -226,7 +227,7 @@ def test_av_only_loop_sleeps_each_step_and_stops_cleanly_on_ctrl_c(tmp_path, mod
         rollout = env.rollout(2, PolicyActor(av_policy, seed=0))
     finally:
         env.close()
-    logged = np.stack([r["action"] for r in replay(tmp_path / "av.h5")])
+    logged = np.stack([r["action"] for r in replay(tmp_path / "av")])
     np.testing.assert_allclose(logged, rollout.get(keys.ACTION_CHUNK).reshape(-1, 7)[:6].numpy(), atol=1e-5)
 
 
@@ -234,14 +235,26 @@ def test_cli_run_on_the_sim_robot(tmp_path, models, capsys):
     policy, nvs_model = models
     save_checkpoint(tmp_path / "policy", policy, policy.config.to_dict())
     save_nvs(tmp_path / "nvs", nvs_model)
-    log_path = tmp_path / "cli.h5"
+    log_path = tmp_path / "cli"
     args = ["run", "--policy", str(tmp_path / "policy"), "--nvs", str(tmp_path / "nvs"), "--robot", "sim",
-            "--task", "lift", "--steps", "5", "--log", str(log_path), "--rate", "0"]
+            "--task", "Lift", "--steps", "5", "--log", str(log_path), "--rate", "0"]
     assert main(args) == 0
     assert "5 steps, 2 policy queries" in capsys.readouterr().out
     assert summarize_log(log_path)["steps"] == 5
+    assert main(args) == 2  # an existing log is never overwritten
+    assert "never overwritten" in capsys.readouterr().err and summarize_log(log_path)["steps"] == 5
     assert main(["run", *args[1:8], "strawberry", *args[9:]]) == 2
-    assert "real-robot task" in capsys.readouterr().err
+    assert "expected a simulated env name" in capsys.readouterr().err
+
+    # Without --task the env is the one the policy was trained on (task.json beside its weights).
+    no_task = [a for a in args if a not in ("--task", "Lift")]
+    no_task[no_task.index(str(log_path))] = str(tmp_path / "cli2")
+    assert main(no_task) == 2 and "pass --task" in capsys.readouterr().err
+    (tmp_path / "policy" / "task.json").write_text('{"task": "lift", "env_name": "Lift", "robot": "Panda"}')
+    assert main(no_task) == 0 and summarize_log(tmp_path / "cli2")["steps"] == 5
+    (tmp_path / "policy" / "task.json").write_text('{"task": "strawberry", "env_name": null, "robot": null}')
+    no_task[no_task.index(str(tmp_path / "cli2"))] = str(tmp_path / "cli3")
+    assert main(no_task) == 2 and "real-robot task" in capsys.readouterr().err
 
 
 def test_observation_validates_what_a_robot_returns():

@@ -415,6 +415,31 @@ def test_buffer_is_cached_and_rebuilt_when_the_source_changes(demos, tmp_path):
     assert b2.episodes("valid").shape[0] == 2 and b2.episodes("train").shape[0] == 1
 
 
+def test_fingerprint_is_the_content_not_the_file(demos, tmp_path):
+    from synih.data.buffer import fingerprint
+    from synih.data.hdf5 import DIGEST_ATTR, demo_digest
+
+    fp = fingerprint(demos)
+    copy = _copy(demos, tmp_path)
+    os.utime(copy, ns=(1, 1))  # another place, another mtime: the same demonstrations
+    assert fingerprint(copy) == fp
+    with open_dataset(demos) as reader:  # the same episodes written again, uncompressed this time
+        episodes = [(n, reader.episode(n), split) for split in schema.MASKS for n in reader.mask(split)]
+        env_args = json.loads(reader.file["data"].attrs["env_args"])
+    with DemoWriter(tmp_path / "again.hdf5", env_args, compression=None) as w:
+        for name, ep, split in sorted(episodes, key=lambda e: schema.demo_index(e[0])):
+            w.add(ep, name=name, split=split)
+    assert fingerprint(tmp_path / "again.hdf5") == fp
+    with h5py.File(copy, "r+") as f:  # a file from elsewhere, without recorded digests: computed
+        g = f["data/demo_1"]
+        assert g.attrs[DIGEST_ATTR] == demo_digest(g)
+        del g.attrs[DIGEST_ATTR]
+    assert fingerprint(copy) == fp
+    with h5py.File(copy, "r+") as f:  # one action changed: another fingerprint
+        f["data/demo_1/actions"][3, 0] += 0.5
+    assert fingerprint(copy) != fp
+
+
 def test_policy_windows_swap_whole_in_hand_windows_for_synthesized_frames(buffer):
     from synih.data.buffer import ImageSwap
 

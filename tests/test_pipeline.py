@@ -114,6 +114,8 @@ def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(
     weights = [load_file(find(root / "artifacts", "policy", cameras=["agentview"])[0] / "policy" / "model.safetensors")
                for root in (tmp_path / "shared", tmp_path / "alone")]
     assert weights[0].keys() == weights[1].keys() and all((weights[0][k] == weights[1][k]).all() for k in weights[0])
+    record = json.loads((find(tmp_path / "alone" / "artifacts", "policy")[0] / "policy" / "task.json").read_text())
+    assert record == {"task": "lift", "env_name": "Lift", "robot": "Panda"}  # where deployment runs it
 
 
 @pytest.mark.slow

@@ -3,7 +3,7 @@ policy, frame sampling for NVS training, and normalization statistics.
 
 :func:`load_buffer` converts ``<task>/demos.hdf5`` once into ``<task>/demos.buffer/`` (one
 memory-mapped TensorDict per split, as TorchRL's own dataset classes store theirs) and reuses it
-while the source file's fingerprint (size, mtime, hash of attrs and masks) is unchanged. Frames
+while the source file's fingerprint (a hash of its content) is unchanged. Frames
 are stored flat, episode after episode, under the keys of :mod:`synih.keys` (images uint8 CHW)
 plus ``schema.EPISODE`` (demo number) and ``schema.STEP`` (step in the demo). Nothing reads the
 whole image array into RAM: sampling gathers rows from the memmap.
@@ -31,7 +31,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from synih import keys
 from synih.data import schema
-from synih.data.hdf5 import open_dataset
+from synih.data.hdf5 import DIGEST_ATTR, demo_digest, open_dataset
 from synih.data.validate import dataset_error, open_h5
 
 BUFFER_VERSION = 1
@@ -53,9 +53,10 @@ def buffer_dir(dataset_path) -> Path:
 
 
 def fingerprint(dataset_path) -> dict:
-    """Identity of a source file: size, mtime and a hash of its attrs, demo lengths and masks."""
+    """Identity of a source file's content: a hash of its attrs, each demo's content digest (the
+    one :class:`~synih.data.hdf5.DemoWriter` recorded, else computed now) and its masks. File
+    times and paths do not enter, so a copied data root keeps its models."""
     p = Path(dataset_path)
-    st = p.stat()
     h = hashlib.sha256()
     with open_h5(p) as f:
         data = f.get("data")
@@ -64,11 +65,11 @@ def fingerprint(dataset_path) -> dict:
         for k in sorted(data.attrs):
             h.update(f"{k}={data.attrs[k]}".encode())
         for name in schema.sorted_demo_names(data.keys()):
-            h.update(f"{name}:{data[name].attrs.get('num_samples')}".encode())
-            h.update(hashlib.sha256(str(data[name].attrs.get("model_file", "")).encode()).digest())
+            digest = data[name].attrs.get(DIGEST_ATTR) or demo_digest(data[name])
+            h.update(f"{name}:{digest}".encode())
         for m in sorted(f.get("mask", {}).keys()):
             h.update(f"mask/{m}=".encode() + b",".join(f["mask"][m][()]))
-    return {"version": BUFFER_VERSION, "size": st.st_size, "mtime_ns": st.st_mtime_ns, "attrs_sha256": h.hexdigest()}
+    return {"version": BUFFER_VERSION, "content_sha256": h.hexdigest()}
 
 
 def _episode_td(reader, name: str) -> TensorDict:

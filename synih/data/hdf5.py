@@ -9,6 +9,7 @@ continues, so a re-run with more demos adds to the file instead of restarting.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import uuid
@@ -25,6 +26,23 @@ from synih.data import schema
 from synih.data.validate import DatasetError, dataset_error, open_h5, read_env_args, validate_file
 
 COMPRESSIONS = ("gzip", "lzf", None)
+DIGEST_ATTR = "sha256"
+
+
+def demo_digest(group: h5py.Group) -> str:
+    """SHA-256 of one demo's content: every dataset's path, dtype, shape and bytes, and the
+    group's attributes (except the digest itself). Independent of compression, chunking, file
+    times and where the file lives, so identical demonstrations get identical digests."""
+    h = hashlib.sha256()
+    for k in sorted(a for a in group.attrs if a != DIGEST_ATTR):
+        h.update(f"attr {k}={group.attrs[k]!r}\n".encode())
+    datasets = []
+    group.visititems(lambda name, obj: datasets.append(name) if isinstance(obj, h5py.Dataset) else None)
+    for name in sorted(datasets):
+        x = np.ascontiguousarray(group[name][()])
+        h.update(f"data {name} {x.dtype.str} {x.shape}\n".encode())
+        h.update(x.tobytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -174,6 +192,7 @@ class DemoWriter:
                                    compression_opts=self.compression_opts)
             else:
                 grp.create_dataset(path, data=x)
+        grp.attrs[DIGEST_ATTR] = demo_digest(grp)  # read back from the file: what a reader will hash
         self._splits[name] = split or ("valid" if schema.is_valid_split(index, self.val_ratio) else "train")
         self._total += n
         self._next = max(self._next, index + 1)

@@ -38,6 +38,7 @@ collect:
   workers: 2
   val_ratio: 0.1
   seed: 0
+  commit_every_s: 60   # the demos so far are committed this often: a killed collection loses at most this much
 
 policy:              # the policy architecture (PolicyConfig) + its training; paper values, profiles shrink them
   obs_horizon: 2

@@ -82,6 +82,7 @@ def stage_collect(cfg: DictConfig, locked: bool = False) -> Path:
         cfg.task.env_name, path, int(cfg.collect.num_demos), image_size=int(cfg.env.image_size),
         workers=int(cfg.collect.workers), seed=int(cfg.collect.seed), horizon=int(cfg.task.horizon),
         val_ratio=float(cfg.collect.val_ratio), cheap_render=bool(cfg.env.cheap_render),
+        commit_every_s=float(cfg.collect.commit_every_s),
     )
     print(f"[collect] {summary.total_demos} demos of {cfg.task.name} in {path} "
           f"({summary.demos} new, {summary.failures} failed attempts, {summary.seconds_per_demo:.1f} s/demo)")
@@ -595,6 +596,7 @@ def check_config(cfg: DictConfig) -> None:
                      ("eval.retries", 0), ("eval.videos", 0), ("eval.nvs_frames", 1), ("env.image_size", 8)):
         _setting(cfg, key, int, low)
     _setting(cfg, "collect.val_ratio", float, 0.0, 0.9)
+    _setting(cfg, "collect.commit_every_s", float, 0.0)
     _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
     if cfg.policy.train.get("synth_ih_prob") is not None:

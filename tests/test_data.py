@@ -362,6 +362,20 @@ def test_extension_keeps_demos_and_continues_numbering(demos, tmp_path):
         collect_demos("Lift", target, num_demos=5, image_size=48, workers=0, progress=False)
 
 
+def test_collection_committed_after_every_demo_gives_the_uninterrupted_file(demos, tmp_path, monkeypatch):
+    """commit_every_s=0: the file is replaced after each demo (what a kill can at most lose); the
+    demonstrations are the same as one commit at the end."""
+    from synih.data.buffer import fingerprint
+    from synih.data.collect import collect_demos
+
+    commit, seen = DemoWriter.commit, []
+    monkeypatch.setattr(DemoWriter, "commit", lambda self: (seen.append(self.num_demos), commit(self))[1])
+    collect_demos("Lift", tmp_path / "demos.hdf5", num_demos=3, image_size=SIZE, workers=0, seed=0, horizon=80,
+                  val_ratio=VAL_RATIO, progress=False, commit_every_s=0.0)
+    assert seen == [1, 2, 3]  # the real commit, counted
+    assert fingerprint(tmp_path / "demos.hdf5") == fingerprint(demos)
+
+
 def test_collect_rejects_a_task_without_expert(tmp_path):
     from synih.data.collect import collect_demos
 

@@ -173,14 +173,17 @@ class _InProcessPool:
 def collect_demos(task_env_name: str, out_path, num_demos: int, image_size: int = 84, workers: int = 2,
                   seed: int = 0, horizon: int = 400, *, extend: bool = True, val_ratio: float = 0.1,
                   max_attempts: int | None = None, success_hold: int = 3, cheap_render: bool = True,
-                  compression: str | None = "gzip", progress: bool = True) -> CollectSummary:
+                  compression: str | None = "gzip", progress: bool = True, commit_every_s: float = 60.0) -> CollectSummary:
     """Make ``out_path`` hold ``num_demos`` successful expert demos of robosuite env ``task_env_name``.
 
     With ``extend`` and an existing valid file of the same task and image size, only the missing
     ``num_demos - existing`` demos are collected (attempts continue after the file's last one);
     otherwise the file is replaced. ``workers`` processes (0: in this process) each own one env.
     Fails (RuntimeError, nothing written) if ``max_attempts`` (default 2 * num_demos + 10)
-    attempts do not give enough successes. The file only changes at the end (atomic replace).
+    attempts do not give enough successes (the demos committed so far stay). The file is
+    replaced atomically at the end and, on the way, every ``commit_every_s`` seconds with the demos
+    collected so far, so a killed collection loses at most that much work and a re-run continues
+    with the same attempts (the same demonstrations as an uninterrupted run).
     """
     from synih.envs import EnvConfig
     from synih.envs.experts import supported_tasks
@@ -213,7 +216,7 @@ def collect_demos(task_env_name: str, out_path, num_demos: int, image_size: int 
     if workers == 0:
         _worker_init(config, success_hold)
     writer = DemoWriter(out_path, make_env_args(config), extend=extend, val_ratio=val_ratio, compression=compression)
-    failures, done = 0, 0
+    failures, done, last_commit = 0, 0, time.perf_counter()
     try:
         pending: deque = deque()
         nxt = first_attempt
@@ -233,6 +236,10 @@ def collect_demos(task_env_name: str, out_path, num_demos: int, image_size: int 
             writer.add(ep)
             done += 1
             bar.update(1)
+            if done < need and time.perf_counter() - last_commit >= commit_every_s:
+                writer.commit()
+                writer = DemoWriter(out_path, make_env_args(config), extend=True, val_ratio=val_ratio, compression=compression)
+                last_commit = time.perf_counter()
         bar.close()
         writer.commit()
     except BaseException:

@@ -205,6 +205,7 @@ class NVSTrainer:
         if found is None:
             return False
         path, state, config, extra = found
+        print(f"[nvs] resuming from {path}", flush=True)
         if NVSConfig.from_dict(config["nvs"]) != self.model.config or config["trainer"]["finetune"] != self.cfg.finetune:
             raise ValueError(f"NVSTrainer.resume {path}: the checkpoint's NVS config or finetune mode differs "
                              "from this run's (use a new run_dir)")

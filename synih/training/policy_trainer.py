@@ -144,6 +144,7 @@ class PolicyTrainer:
         if found is None:
             return False
         path, state, config, extra = found
+        print(f"[policy] resuming from {path}", flush=True)
         if PolicyConfig.from_dict(config["policy"]) != self.policy.config:
             raise ValueError(f"PolicyTrainer.resume {path}: checkpoint policy config differs from the policy being trained")
         self.policy.load_state_dict(state, strict=True)

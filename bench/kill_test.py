@@ -12,7 +12,8 @@ everything on disk reads back: the demonstration file validates, every step chec
 the evaluation's files are whole JSON, the deployment log replays whole chunks. Then the stage
 runs to the end, resuming; the final demonstrations, models and results must be complete, the
 evaluation must give the reference run's per-trial results, and no temporary or half-replaced
-files may remain. Prints one row per stage; exits non-zero if any check failed.
+files may remain; the resumed collection must hold the same demonstrations (content fingerprint)
+as the uninterrupted one. Prints one row per stage; exits non-zero if any check failed.
 """
 
 from __future__ import annotations
@@ -32,11 +33,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CKPT_EVERY, TRAIN_STEPS = 20, 120
-BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", "collect.num_demos=8", "collect.commit_every_s=3",
-        f"nvs.train.num_steps={TRAIN_STEPS}", f"nvs.train.checkpoint_every={CKPT_EVERY}", "nvs.train.val_every=60",
+CKPT_EVERY, TRAIN_STEPS = 30, 300
+BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", "collect.num_demos=60", "collect.commit_every_s=3",
+        f"nvs.train.num_steps={TRAIN_STEPS}", f"nvs.train.checkpoint_every={CKPT_EVERY}", "nvs.train.val_every=150",
         "nvs.train.log_every=1", f"policy.train.num_steps={TRAIN_STEPS}", f"policy.train.checkpoint_every={CKPT_EVERY}",
-        "policy.train.val_every=60", "policy.train.log_every=1"]  # every stage: the same data and models
+        "policy.train.val_every=150", "policy.train.log_every=1"]  # every stage: the same data and models
 STAGES = {
     "collect": ["stage=collect"],
     "nvs": ["stage=nvs"],
@@ -56,7 +57,7 @@ def deploy_cmd(root: Path, run: str) -> list[str]:
 
     policy = find(root / "artifacts", "policy", cameras=["agentview", "robot0_eye_in_hand"])[0] / "policy"
     nvs = find(root / "artifacts", "nvs")[0] / "nvs"
-    return [sys.executable, "-m", "synih.deploy", "run", "--policy", str(policy), "--nvs", str(nvs), "--steps", "300",
+    return [sys.executable, "-m", "synih.deploy", "run", "--policy", str(policy), "--nvs", str(nvs), "--steps", "600",
             "--rate", "0", "--log-chunk", "10", "--log", str(root / "deploy" / run)]
 
 
@@ -80,7 +81,7 @@ class Run:
             for line in lines:
                 text = line.decode(errors="replace")
                 self.out.append(text)
-                if self.first_progress is None and (PROGRESS.search(text) or text.startswith("[deploy]")):
+                if self.first_progress is None and (PROGRESS.search(text) or text.startswith("[deploy] running")):
                     self.first_progress = time.monotonic() - self.t0
 
     def last_progress(self) -> int:
@@ -172,12 +173,16 @@ def run_stage(stage: str, ref: Path, root: Path, kills: int, rng) -> dict:
     duration, start = time.monotonic() - t0, reference.first_progress or 0.0
     expected = results_of(*refs[0]) if stage == "eval" else None
     row = {"stage": stage, "kills": kills, "killed_mid_run": 0, "readable": 0, "max_lost": 0, "failures": []}
+    runs: list[Run] = []
     if stage == "eval" and results_of(*refs[1]) != expected:
         row["failures"].append("two uninterrupted evaluations differ")
     for i in range(kills):
         name = f"{stage}-{i}"
         r = Run(cmd(root, name))
-        delay = float(rng.uniform(start, max(duration, start + 1.0)))
+        runs.append(r)
+        # Collection: kills within its first 20 s, so that each run has demos left to collect.
+        end = min(duration, start + 20.0) if stage == "collect" else duration
+        delay = float(rng.uniform(start, max(end, start + 1.0)))
         deadline = time.monotonic() + delay
         while time.monotonic() < deadline and r.proc.poll() is None:
             time.sleep(0.05)
@@ -195,14 +200,20 @@ def run_stage(stage: str, ref: Path, root: Path, kills: int, rng) -> dict:
         print(f"[kill] {stage} #{i} at {delay:.1f} s: {'finished first' if finished else 'killed'}; {detail}", flush=True)
     final = Run(cmd(root, f"{stage}-final"))
     rc = final.wait()
-    row["resumed"] = any("resuming from" in line for line in final.out) if stage in ("nvs", "policy") else None
+    runs.append(final)
+    row["resumed"] = sum(any("resuming from" in line for line in r.out) for r in runs) if stage in ("nvs", "policy") else None
     if rc != 0:
         row["failures"].append(f"final run exit {rc}: " + " | ".join(final.out[-5:]))
+    if stage == "collect":
+        from synih.data.buffer import fingerprint
+
+        if fingerprint(root / "lift" / "demos.hdf5") != fingerprint(ref / "lift" / "demos.hdf5"):
+            row["failures"].append("the resumed collection's demonstrations differ from the uninterrupted run's")
     if stage == "eval" and results_of(root, f"{stage}-final") != expected:
         row["failures"].append("final evaluation differs from the reference run's per-trial results")
     if stage == "deploy":
         ok, _, detail = state_ok(stage, root, f"{stage}-final", 0)
-        if not ok or "300 steps" not in detail:
+        if not ok or "600 steps" not in detail:
             row["failures"].append(f"final log: {detail}")
     row["leftovers"] = leftovers(root)
     if row["leftovers"]:
@@ -225,10 +236,11 @@ def main(argv=None) -> int:
     rows = [run_stage(stage, ref, root, a.kills, rng) for stage in a.stages]
     print(f"\n{'stage':8s} {'kills':>5s} {'mid-run':>7s} {'readable':>8s} {'max lost':>8s} {'resumed':>7s}  result")
     for r in rows:
-        resumed = "-" if r["resumed"] is None else ("yes" if r["resumed"] else "no")
+        resumed = "-" if r["resumed"] is None else str(r["resumed"])
         print(f"{r['stage']:8s} {r['kills']:5d} {r['killed_mid_run']:7d} {r['readable']:8d} {r['max_lost']:8d} {resumed:>7s}  "
               + ("ok" if not r["failures"] else "; ".join(r["failures"])))
-    print(f"(max lost: training steps between the last progress printed and the newest checkpoint; interval {CKPT_EVERY})")
+    print(f"(max lost: training steps between the last progress printed and the newest checkpoint, interval {CKPT_EVERY}; "
+          "resumed: runs that resumed a checkpoint)")
     return 0 if all(not r["failures"] for r in rows) else 1
 
 

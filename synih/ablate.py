@@ -2,8 +2,9 @@
 
     python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
 
-``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` (calibration, nvs_objective,
-nvs_inputs, crop, backbone, pretrained_vs_finetuned)::
+Run from the synih checkout: ``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` of the
+current directory (calibration, nvs_objective, nvs_inputs, crop, backbone,
+pretrained_vs_finetuned)::
 
     title: what the sweep asks
     views: [av, av_gtih, av_synih]    # every variant runs under each of these view configs
@@ -43,8 +44,19 @@ from pathlib import Path
 
 from synih.files import atomic_path, write_text
 
-ROOT = Path(__file__).resolve().parents[1]
-ABLATION_DIR = ROOT / "conf" / "ablation"
+
+def project_dir() -> Path:
+    """The checkout the sweeps run in: the current directory, holding ``train.py`` and ``conf/``
+    (the sweeps are jobs of that train.py, with its configs)."""
+    here = Path.cwd()
+    if not (here / "train.py").is_file() or not (here / "conf" / "config.yaml").is_file():
+        raise FileNotFoundError(f"{here}: no train.py and conf/config.yaml here; run python -m synih.ablate from the synih checkout")
+    return here
+
+
+def ablation_dir() -> Path:
+    """``conf/ablation/`` of the project: one YAML per sweep."""
+    return project_dir() / "conf" / "ablation"
 BASE_TOKEN = "<base>"
 PLOTS = ("bars", "line")
 
@@ -64,7 +76,7 @@ class Job:
     overrides: tuple[str, ...]
 
     def command(self, run_dir: Path) -> list[str]:
-        return [sys.executable, str(ROOT / "train.py"), *self.overrides, f"hydra.run.dir={run_dir}"]
+        return [sys.executable, str(project_dir() / "train.py"), *self.overrides, f"hydra.run.dir={run_dir}"]
 
 
 @dataclass(frozen=True)
@@ -148,14 +160,19 @@ class Ablation:
 
 
 def available() -> list[str]:
-    return sorted(p.stem for p in ABLATION_DIR.glob("*.yaml"))
+    """The sweep names of ``conf/ablation/`` (none outside a checkout)."""
+    try:
+        return sorted(p.stem for p in ablation_dir().glob("*.yaml"))
+    except FileNotFoundError:
+        return []
 
 
-def load_ablation(name: str, directory: Path = ABLATION_DIR) -> Ablation:
-    """The sweep ``directory/name.yaml`` (one-line errors for a missing file or a bad entry)."""
+def load_ablation(name: str, directory: Path | None = None) -> Ablation:
+    """The sweep ``directory/name.yaml`` (default ``conf/ablation/``; one-line errors for a missing
+    file or a bad entry)."""
     from omegaconf import OmegaConf
 
-    path = Path(directory) / f"{name}.yaml"
+    path = Path(directory if directory is not None else ablation_dir()) / f"{name}.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"ablation {name!r}: no {path} (available: {', '.join(available())})")
     raw = OmegaConf.to_container(OmegaConf.load(path))
@@ -183,7 +200,7 @@ def compose_config(overrides):
     """The config train.py would run with ``overrides`` (Hydra compose, nothing runs)."""
     from hydra import compose, initialize_config_dir
 
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(project_dir() / "conf"), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
 
 
@@ -264,7 +281,7 @@ def base_synthesizer(ablation: Ablation, overrides=()) -> str:
 
     from synih.pipeline import stage_nvs
 
-    cmd = [sys.executable, str(ROOT / "train.py"), *ablation.base_overrides(overrides)]
+    cmd = [sys.executable, str(project_dir() / "train.py"), *ablation.base_overrides(overrides)]
     _train(cmd, "base synthesizer")
     torch.set_num_threads(1)
     return str(stage_nvs(compose_config(ablation.base_overrides(overrides))))  # the cached model just trained
@@ -495,7 +512,7 @@ def main(argv=None) -> None:
         jobs = ablation.jobs(args.overrides, base_dir=args.base, only=only)
         print(f"ablation {ablation.name}: {ablation.title}; {len(jobs)} jobs -> {root}/<job>/results.json")
         if needs_base and args.base is None:
-            cmd = [sys.executable, str(ROOT / "train.py"), *ablation.base_overrides(args.overrides)]
+            cmd = [sys.executable, str(project_dir() / "train.py"), *ablation.base_overrides(args.overrides)]
             print(f"  base (its model directory replaces {BASE_TOKEN}): {shlex.join(cmd)}")
         for job in jobs:
             print(f"  {job.name}: {shlex.join(job.command(root / job.name))}")

@@ -328,6 +328,7 @@ def _run(a) -> int:
     except BaseException:
         robot.close()
         raise
+    print(f"[deploy] running {a.policy} on sim {robot.env.config.env_name} for {a.steps} steps -> {a.log}", flush=True)
     s = loop.run(a.steps)
     print(f"[deploy] {s.steps} steps, {s.queries} policy queries, {s.synthesized} synthesized frames, "
           f"{s.overruns} overruns / {s.sleeps} sleeps, stop: {s.stop_reason}; final {loop.final} -> {s.log_path}")

@@ -199,6 +199,20 @@ def test_dry_run_lists_the_jobs_and_bad_requests_fail_clearly(capsys):
         load_ablation("nope")
 
 
+def test_sweeps_are_read_from_the_checkout_they_run_in(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # not a checkout: one line saying what is missing
+    assert available() == []
+    with pytest.raises(FileNotFoundError, match="no train.py and conf/config.yaml here"):
+        load_ablation("calibration")
+    (tmp_path / "conf" / "ablation").mkdir(parents=True)
+    (tmp_path / "train.py").write_text("")
+    (tmp_path / "conf" / "config.yaml").write_text("")
+    (tmp_path / "conf" / "ablation" / "mine.yaml").write_text("title: mine\nviews: [av]\nvariants: {a: [seed=1], b: [seed=2]}\n")
+    assert available() == ["mine"]
+    job = load_ablation("mine").jobs()[0]
+    assert job.command(tmp_path / "run")[1] == str(tmp_path / "train.py")
+
+
 def test_a_job_counts_as_done_only_with_results_and_the_same_overrides(tmp_path):
     job = Job("a-av", "a", "av", ("threads=1", "views=av"))
     (tmp_path / ".hydra").mkdir()

@@ -1,0 +1,140 @@
+"""Training speed on this CPU: one policy and one NVS training step, today's settings against what torch offers.
+
+    .venv/bin/python bench/train_speed.py [--steps 8] [--repeats 3] [--threads 1] [--compile]
+
+The real trainers (``PolicyTrainer``, ``NVSTrainer``) at the CPU profile's sizes - the dual-view
+policy (64 px, ResNet width 8, UNet 64/128/256, batch 32) and the small synthesizer (32 px, batch
+16) - take ``--steps`` timed steps after two warm-up steps, on random inputs (speed does not
+depend on content). Variants, each on a freshly built trainer, interleaved over ``--repeats``
+rounds so that load drift hits all of them alike:
+
+- ``today``: the settings the pipeline uses (policy bf16 autocast, NVS amp "auto");
+- ``fp32``: autocast off;
+- ``channels_last``: the model's 4-D weights (and so its conv activations) in NHWC;
+- ``fused adamw``: ``torch.optim.AdamW(fused=True)`` instead of the default for-each kernel;
+- ``compile`` (with ``--compile``): ``torch.compile`` of the policy / the NVS UNet; its one-time
+  compile seconds are reported apart.
+
+Prints the median ms per step, the ratio to ``today`` (< 1 is faster) and peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from synih import keys  # noqa: E402
+
+VARIANTS = ("today", "fp32", "channels_last", "fused adamw")
+
+
+def policy_trainer(variant: str, tmp: str):
+    from synih.modules.policy import PolicyConfig, VisuomotorPolicy
+    from synih.training.policy_trainer import PolicyTrainer, TrainerConfig
+
+    torch.manual_seed(0)
+    cfg = PolicyConfig(image_size=(64, 64), width=8, stem_pool=False, num_keypoints=32, feature_dim=128,
+                       down_dims=(64, 128, 256), obs_horizon=1, pred_horizon=16, n_action_steps=8)
+    b = 32
+    data = {k: torch.randint(0, 256, (b, 1, 3, 64, 64), dtype=torch.uint8) for k in cfg.image_keys}
+    for k, d in ((keys.EEF_POS, 3), (keys.EEF_QUAT, 4), (keys.GRIPPER_QPOS, 2)):
+        data[k] = torch.randn(b, 1, d)
+    data[keys.ACTION] = torch.rand(b, cfg.pred_horizon, cfg.action_dim) * 2 - 1
+    batch = TensorDict(data, batch_size=[b])
+    policy = VisuomotorPolicy(cfg).fit_normalizers(batch)
+    trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=variant != "fp32", lr=1e-3), tmp)
+    return trainer, policy, batch
+
+
+def nvs_trainer(variant: str, tmp: str):
+    from synih.modules.nvs import NVSConfig, NVSModel
+    from synih.training.nvs_trainer import NVSTrainer, NVSTrainerConfig
+
+    torch.manual_seed(0)
+    model = NVSModel(NVSConfig.preset("small", image_size=32, prediction_type="sample", zero_terminal_snr=True))
+    b = 16
+    T = torch.eye(4).expand(b, 4, 4).clone()
+    T[:, :3, 3] = torch.randn(b, 3) * 0.1
+    frames = TensorDict({keys.AV_IMAGE: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+                         keys.IH_IMAGE: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+                         keys.T_AV_IH: T, keys.fovy_key(keys.AGENTVIEW): torch.full((b, 1), 0.8)}, batch_size=[b])
+    cfg = NVSTrainerConfig(num_steps=10**6, batch_size=b, warmup_steps=0, amp="none" if variant == "fp32" else "auto")
+    return NVSTrainer(model, cfg, tmp), model, [frames]
+
+
+def apply(variant: str, trainer, model, compile_s: list) -> None:
+    """Change a freshly built trainer into ``variant`` (what a setting for it would do)."""
+    from diffusers.optimization import get_scheduler
+
+    if variant == "channels_last":
+        model.to(memory_format=torch.channels_last)
+    elif variant == "fused adamw":
+        opt = trainer.optimizer
+        trainer.optimizer = torch.optim.AdamW(opt.param_groups, fused=True)
+        trainer.scheduler = get_scheduler("constant", trainer.optimizer)
+    elif variant == "compile":
+        t0 = time.perf_counter()
+        if hasattr(trainer, "policy"):
+            trainer.model = torch.compile(trainer.model)
+        else:
+            model.unet = torch.compile(model.unet)
+        compile_s.append(time.perf_counter() - t0)  # lazy: the real cost lands in the warm-up steps
+
+
+def time_variant(kind: str, variant: str, steps: int, compile_s: list) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer, model, batch = (policy_trainer if kind == "policy" else nvs_trainer)(variant, tmp)
+        apply(variant, trainer, model, compile_s)
+        t0 = time.perf_counter()
+        for _ in range(2):
+            trainer.train_step(batch)
+        if variant == "compile":
+            compile_s.append(time.perf_counter() - t0)
+        times = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            trainer.train_step(batch)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--compile", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    import os
+
+    variants = VARIANTS + (("compile",) if a.compile else ())
+    load0 = os.getloadavg()[0]
+    print(f"torch {torch.__version__}, {a.threads} thread(s), load average {load0:.2f}")
+    print(f"{'model':7s} {'variant':14s} {'ms/step':>8s} {'vs today':>8s}")
+    for kind in ("policy", "nvs"):
+        med, compile_s = {v: [] for v in variants}, []
+        for _ in range(a.repeats):
+            for v in variants:
+                med[v].append(time_variant(kind, v, a.steps, compile_s))
+        ms = {v: 1e3 * statistics.median(m) for v, m in med.items()}
+        for v in variants:
+            print(f"{kind:7s} {v:14s} {ms[v]:8.1f} {ms[v] / ms['today']:8.2f}", flush=True)
+        if compile_s:
+            print(f"{kind:7s} compile: {sum(compile_s) / a.repeats:.0f} s per build (first steps included)")
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak RSS {rss:.0f} MiB; load average {os.getloadavg()[0]:.2f} after")
+
+
+if __name__ == "__main__":
+    main()

@@ -2,8 +2,8 @@
 
     .venv/bin/python bench/cpu_threads.py [--steps 15] [--repeats 3]
 
-One training step of the CPU-profile dual-view policy (64 px, ResNet width 8, UNet 64/128/256,
-batch 32, bf16 autocast, random images: speed does not depend on content) is timed in spawned
+One training step of the dual-view policy with the settings ``python train.py`` composes (CPU
+profile, Lift; random inputs: speed does not depend on content; see train_speed.py) is timed in spawned
 processes: one job alone, then two identical jobs started together (a barrier lines them up),
 for each thread count. Prints the median seconds per step over ``--steps`` steps x ``--repeats``
 runs, each job's steps/s, the machine's total, and the slowdown against the same job alone;
@@ -27,26 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def job(threads: int, steps: int, barrier, out) -> None:
     """Time ``steps`` training steps (after 2 warm-up steps) with ``threads`` torch threads."""
     import torch
-
-    from synih import keys
-    from synih.modules.policy import PolicyConfig, VisuomotorPolicy
-    from synih.training.policy_trainer import PolicyTrainer, TrainerConfig
+    from train_speed import policy_trainer
 
     torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    cfg = PolicyConfig(image_size=(64, 64), width=8, stem_pool=False, num_keypoints=32, feature_dim=128,
-                       down_dims=(64, 128, 256), obs_horizon=1, pred_horizon=16, n_action_steps=8)
-    b = 32
-    data = {k: torch.randint(0, 256, (b, 1, 3, 64, 64), dtype=torch.uint8) for k in cfg.image_keys}
-    for k, d in ((keys.EEF_POS, 3), (keys.EEF_QUAT, 4), (keys.GRIPPER_QPOS, 2)):
-        data[k] = torch.randn(b, 1, d)
-    data[keys.ACTION] = torch.rand(b, cfg.pred_horizon, cfg.action_dim) * 2 - 1
-    from tensordict import TensorDict
-
-    batch = TensorDict(data, batch_size=[b])
-    policy = VisuomotorPolicy(cfg).fit_normalizers(batch)
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=True), tmp)
+        trainer, _, batch = policy_trainer("today", tmp)
         for _ in range(2):
             trainer.train_step(batch)
         barrier.wait()

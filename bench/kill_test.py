@@ -6,7 +6,8 @@ On a fresh data root, at the smoke profile with longer training, each stage - co
 training, policy training, evaluation, deployment - first runs once uninterrupted on a reference
 root (its duration sets the window), then ``--kills`` times on the test root, each time killed
 (the whole process group, workers included) at a uniformly random moment between the stage's
-first progress output and the reference duration. After every kill the script checks that
+first progress output and the reference duration; a run that completed the stage before its kill
+(a resumed run has less left to do) is followed by a fresh start, so that every kill finds work. After every kill the script checks that
 everything on disk reads back: the demonstration file validates, every step checkpoint loads
 (and the newest is at most one checkpoint interval behind the last progress the run printed),
 the evaluation's files are whole JSON, the deployment log replays whole chunks. Then the stage
@@ -34,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CKPT_EVERY, TRAIN_STEPS = 30, 300
-BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", "collect.num_demos=60", "collect.commit_every_s=3",
+BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", "collect.num_demos=20", "collect.commit_every_s=3",
         f"nvs.train.num_steps={TRAIN_STEPS}", f"nvs.train.checkpoint_every={CKPT_EVERY}", "nvs.train.val_every=150",
         "nvs.train.log_every=1", f"policy.train.num_steps={TRAIN_STEPS}", f"policy.train.checkpoint_every={CKPT_EVERY}",
         "policy.train.val_every=150", "policy.train.log_every=1"]  # every stage: the same data and models
@@ -149,6 +150,66 @@ def state_ok(stage: str, root: Path, run: str, last: int) -> tuple[bool, int | N
     return bool(ok), None, f"{n} steps replay"
 
 
+def done(stage: str, root: Path) -> bool:
+    """Whether ``stage``'s work on ``root`` is complete (a further run would only reuse it)."""
+    if stage == "collect":
+        from synih.data.validate import validate_dataset
+
+        path = root / "lift" / "demos.hdf5"
+        return path.exists() and len(validate_dataset(path)["demos"]) >= 20
+    if stage in ("nvs", "policy"):
+        return any((root / "artifacts" / stage).glob("*/DONE"))
+    return False  # an evaluation with synthesis and a deployment always run anew
+
+
+def reset(stage: str, root: Path) -> None:
+    """Remove what a finished ``stage`` made on ``root``."""
+    if stage == "collect":
+        for p in (root / "lift").glob("demos.*"):
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    elif stage in ("nvs", "policy"):
+        shutil.rmtree(root / "artifacts" / stage, ignore_errors=True)
+
+
+LOG_WRITER = """
+import sys, numpy as np
+from synih.deploy_log import DeployLog
+log = DeployLog(sys.argv[1], {"writer": "kill test"}, chunk_steps=5)
+t = 0
+while True:
+    log.append({"step": t, "image": np.full((32, 32, 3), t % 256, np.uint8), "x": np.arange(8.0) + t})
+    if t == 0:
+        print("started", flush=True)
+    t += 1
+"""
+
+
+def log_kills(root: Path, kills: int, rng) -> list[int]:
+    """SIGKILL a process appending to a deployment log (chunks of 5 steps) ``kills`` times at
+    random moments; each log must replay whole chunks with the values written. Returns the
+    number of steps each log replays; raises AssertionError on a damaged log."""
+    from synih.deploy_log import read_columns, read_meta
+
+    lengths = []
+    for i in range(kills):
+        path = root / f"log{i}"
+        proc = subprocess.Popen([sys.executable, "-c", LOG_WRITER, str(path)], stdout=subprocess.PIPE, cwd=ROOT,
+                                env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert proc.stdout.readline().strip() == b"started"
+        time.sleep(float(rng.uniform(0.0, 0.3)))
+        proc.kill()
+        proc.wait()
+        cols = read_columns(path, warn=False)
+        n = len(cols["step"]) if cols else 0
+        assert n % 5 == 0, f"{path}: {n} steps, not whole chunks"
+        if n:
+            assert (cols["step"] == range(n)).all() and (cols["image"][:, 0, 0, 0] == [t % 256 for t in range(n)]).all(), path
+            assert (cols["x"][:, 0] == range(n)).all(), path
+        assert read_meta(path)["stop_reason"].startswith("no end record"), path
+        lengths.append(n)
+    return lengths
+
+
 def leftovers(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if LEFTOVER.search(p.name))
 
@@ -180,9 +241,7 @@ def run_stage(stage: str, ref: Path, root: Path, kills: int, rng) -> dict:
         name = f"{stage}-{i}"
         r = Run(cmd(root, name))
         runs.append(r)
-        # Collection: kills within its first 20 s, so that each run has demos left to collect.
-        end = min(duration, start + 20.0) if stage == "collect" else duration
-        delay = float(rng.uniform(start, max(end, start + 1.0)))
+        delay = float(rng.uniform(start, max(duration, start + 1.0)))
         deadline = time.monotonic() + delay
         while time.monotonic() < deadline and r.proc.poll() is None:
             time.sleep(0.05)
@@ -198,6 +257,8 @@ def run_stage(stage: str, ref: Path, root: Path, kills: int, rng) -> dict:
         if not ok:
             row["failures"].append(f"kill {i}: {detail}")
         print(f"[kill] {stage} #{i} at {delay:.1f} s: {'finished first' if finished else 'killed'}; {detail}", flush=True)
+        if finished or done(stage, root):
+            reset(stage, root)  # the next kill must find work left: start the stage over
     final = Run(cmd(root, f"{stage}-final"))
     rc = final.wait()
     runs.append(final)
@@ -229,8 +290,13 @@ def main(argv=None) -> int:
     p.add_argument("--root", type=Path, default=Path("/tmp/synih-kill"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stages", nargs="+", default=[*STAGES, "deploy"], choices=[*STAGES, "deploy"])
+    p.add_argument("--log-kills", type=int, default=100, help="kills of a bare deployment-log writer (fast)")
     a = p.parse_args(argv)
     shutil.rmtree(a.root, ignore_errors=True)
+    if a.log_kills:
+        lengths = log_kills(a.root / "logs", a.log_kills, np.random.default_rng(a.seed))
+        print(f"[kill] deployment log writer: {len(lengths)} kills, {len(lengths)} logs replay whole chunks "
+              f"({min(lengths)}-{max(lengths)} steps)", flush=True)
     ref, root = a.root / "reference", a.root / "test"
     rng = np.random.default_rng(a.seed)
     rows = [run_stage(stage, ref, root, a.kills, rng) for stage in a.stages]

@@ -2,13 +2,13 @@
 
     .venv/bin/python bench/train_speed.py [--steps 8] [--repeats 3] [--threads 1] [--compile]
 
-The real trainers (``PolicyTrainer``, ``NVSTrainer``) at the CPU profile's sizes - the dual-view
-policy (64 px, ResNet width 8, UNet 64/128/256, batch 32) and the small synthesizer (32 px, batch
-16) - take ``--steps`` timed steps after two warm-up steps, on random inputs (speed does not
-depend on content). Variants, each on a freshly built trainer, interleaved over ``--repeats``
+The real trainers (``PolicyTrainer``, ``NVSTrainer``) with the settings ``python train.py``
+composes (CPU profile, Lift: the dual-view policy and the small synthesizer) take ``--steps``
+timed steps after two warm-up steps, on random inputs of the right shapes (speed does not depend
+on content). Variants, each on a freshly built trainer, interleaved over ``--repeats``
 rounds so that load drift hits all of them alike:
 
-- ``today``: the settings the pipeline uses (policy bf16 autocast, NVS amp "auto");
+- ``today``: the settings the pipeline uses (the profile's autocast: policy bf16, NVS amp "auto");
 - ``fp32``: autocast off;
 - ``channels_last``: the model's 4-D weights (and so its conv activations) in NHWC;
 - ``fused adamw``: ``torch.optim.AdamW(fused=True)`` instead of the default for-each kernel;
@@ -38,38 +38,61 @@ from synih import keys  # noqa: E402
 VARIANTS = ("today", "fp32", "channels_last", "fused adamw")
 
 
-def policy_trainer(variant: str, tmp: str):
-    from synih.modules.policy import PolicyConfig, VisuomotorPolicy
-    from synih.training.policy_trainer import PolicyTrainer, TrainerConfig
+def profile_config(overrides=("task=lift", "views=av_gtih")):
+    """The config ``python train.py`` runs with (default profile: cpu)."""
+    from hydra import compose, initialize_config_dir
 
-    torch.manual_seed(0)
-    cfg = PolicyConfig(image_size=(64, 64), width=8, stem_pool=False, num_keypoints=32, feature_dim=128,
-                       down_dims=(64, 128, 256), obs_horizon=1, pred_horizon=16, n_action_steps=8)
-    b = 32
-    data = {k: torch.randint(0, 256, (b, 1, 3, 64, 64), dtype=torch.uint8) for k in cfg.image_keys}
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def random_policy_batch(cfg, b: int) -> TensorDict:
+    t, (h, w) = cfg.obs_horizon, cfg.image_size
+    data = {k: torch.randint(0, 256, (b, t, 3, h, w), dtype=torch.uint8) for k in cfg.image_keys}
     for k, d in ((keys.EEF_POS, 3), (keys.EEF_QUAT, 4), (keys.GRIPPER_QPOS, 2)):
-        data[k] = torch.randn(b, 1, d)
+        data[k] = torch.randn(b, t, d)
     data[keys.ACTION] = torch.rand(b, cfg.pred_horizon, cfg.action_dim) * 2 - 1
-    batch = TensorDict(data, batch_size=[b])
-    policy = VisuomotorPolicy(cfg).fit_normalizers(batch)
-    trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=variant != "fp32", lr=1e-3), tmp)
-    return trainer, policy, batch
+    return TensorDict(data, batch_size=[b])
+
+
+def policy_trainer(variant: str, tmp: str):
+    """The CPU profile's dual-view policy and its trainer (``train.py`` settings)."""
+    import dataclasses
+
+    from synih.modules.policy import VisuomotorPolicy
+    from synih.pipeline import policy_configs
+    from synih.training.policy_trainer import PolicyTrainer
+
+    cfg = profile_config()
+    policy_cfg, trainer_cfg = policy_configs(cfg)
+    torch.manual_seed(0)
+    batch = random_policy_batch(policy_cfg, int(cfg.policy.batch_size))
+    policy = VisuomotorPolicy(policy_cfg).fit_normalizers(batch)
+    trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, bf16=trainer_cfg.bf16 and variant != "fp32")
+    return PolicyTrainer(policy, trainer_cfg, tmp), policy, batch
 
 
 def nvs_trainer(variant: str, tmp: str):
-    from synih.modules.nvs import NVSConfig, NVSModel
-    from synih.training.nvs_trainer import NVSTrainer, NVSTrainerConfig
+    """The CPU profile's synthesizer and its trainer, one batch of random frames."""
+    import dataclasses
 
+    from synih.modules.nvs import NVSModel
+    from synih.pipeline import nvs_configs
+    from synih.training.nvs_trainer import NVSTrainer
+
+    cfg = profile_config()
+    nvs_cfg, trainer_cfg = nvs_configs(cfg)
     torch.manual_seed(0)
-    model = NVSModel(NVSConfig.preset("small", image_size=32, prediction_type="sample", zero_terminal_snr=True))
-    b = 16
+    model = NVSModel(nvs_cfg)
+    b, size = trainer_cfg.batch_size, int(cfg.env.image_size)
     T = torch.eye(4).expand(b, 4, 4).clone()
     T[:, :3, 3] = torch.randn(b, 3) * 0.1
-    frames = TensorDict({keys.AV_IMAGE: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
-                         keys.IH_IMAGE: torch.randint(0, 256, (b, 3, 64, 64), dtype=torch.uint8),
+    frames = TensorDict({keys.AV_IMAGE: torch.randint(0, 256, (b, 3, size, size), dtype=torch.uint8),
+                         keys.IH_IMAGE: torch.randint(0, 256, (b, 3, size, size), dtype=torch.uint8),
                          keys.T_AV_IH: T, keys.fovy_key(keys.AGENTVIEW): torch.full((b, 1), 0.8)}, batch_size=[b])
-    cfg = NVSTrainerConfig(num_steps=10**6, batch_size=b, warmup_steps=0, amp="none" if variant == "fp32" else "auto")
-    return NVSTrainer(model, cfg, tmp), model, [frames]
+    trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, time_budget_s=None,
+                                      amp="none" if variant == "fp32" else trainer_cfg.amp)
+    return NVSTrainer(model, trainer_cfg, tmp), model, [frames]
 
 
 def apply(variant: str, trainer, model, compile_s: list) -> None:

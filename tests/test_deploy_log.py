@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
@@ -71,35 +66,8 @@ def test_a_damaged_or_missing_chunk_ends_the_replay_there_with_one_warning(tmp_p
     assert "steps from 3 are missing" in caplog.text
 
 
-WRITER = """
-import sys, numpy as np
-from synih.deploy_log import DeployLog
-log = DeployLog(sys.argv[1], {"writer": "kill test"}, chunk_steps=5)
-t = 0
-while True:
-    log.append({"step": t, "image": np.full((32, 32, 3), t % 256, np.uint8), "x": np.arange(8.0) + t})
-    if t == 0:
-        print("started", flush=True)
-    t += 1
-"""
-
-
 def test_a_log_killed_at_random_moments_always_replays_whole_chunks(tmp_path):
-    rng, lengths = np.random.default_rng(0), []
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
-    for i in range(10):
-        path = tmp_path / f"run{i}"
-        proc = subprocess.Popen([sys.executable, "-c", WRITER, str(path)], stdout=subprocess.PIPE, env=env)
-        assert proc.stdout.readline().strip() == b"started"
-        time.sleep(float(rng.uniform(0.0, 0.3)))
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        cols = read_columns(path, warn=False)
-        n = len(cols["step"]) if cols else 0
-        assert n % 5 == 0  # whole chunks only
-        np.testing.assert_array_equal(cols["step"] if n else [], np.arange(n))
-        if n:
-            assert (cols["image"][:, 0, 0, 0] == np.arange(n) % 256).all()
-        assert read_meta(path)["stop_reason"].startswith("no end record")
-        lengths.append(n)
-    assert max(lengths) > 0  # the kills landed while chunks were being written
+    from bench_scripts import load
+
+    lengths = load("kill_test").log_kills(tmp_path, 10, np.random.default_rng(0))
+    assert len(lengths) == 10 and max(lengths) > 0  # the kills landed while chunks were being written

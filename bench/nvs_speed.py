@@ -251,7 +251,7 @@ def main(argv=None) -> dict:
 
     from synih import keys
     from synih.files import write_json
-    from synih.nvs_eval import _evenly_spaced, image_metrics, mean_image, varying_pixel_mask
+    from synih.nvs_eval import image_metrics, mean_image, varying_pixel_mask
 
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -267,8 +267,7 @@ def main(argv=None) -> dict:
         buffer = load_buffer(args.data)
         train_ih = buffer.frames("train").get(keys.IH_IMAGE)
         mask, mean_ih = varying_pixel_mask(train_ih), mean_image(train_ih)
-        split = buffer.frames(args.split)
-        frames = split[_evenly_spaced(split.batch_size[0], args.frames)].apply(lambda x: x.as_subclass(torch.Tensor))
+        frames = buffer.spaced_frames(args.split, args.frames)
     else:
         frames = _synthetic_frames(teacher.config.image_size, max(batch_sizes))
     measure_quality = args.data is not None and not note

@@ -425,7 +425,6 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     """Image grid of held-out target-task frames, one row each: AV | GT-IH | one column per
     ``ablation.grid`` variant, synthesized by the transform its evaluation used (the job's cached
     model and ``nvs.sampler``; nothing trains)."""
-    import torch
     from omegaconf import OmegaConf
 
     from synih import keys
@@ -439,9 +438,7 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     for variant in ablation.grid:
         cfg = compose_config(by_variant[variant].overrides)
         if inputs is None:
-            valid = load_buffer(demos_path(cfg)).frames("valid")
-            frames = valid[torch.linspace(0, valid.batch_size[0] - 1, rows_shown).round().long()]
-            frames = frames.apply(lambda x: x.as_subclass(torch.Tensor))
+            frames = load_buffer(demos_path(cfg)).spaced_frames("valid", rows_shown)
             columns += [frames.get(keys.AV_IMAGE), frames.get(keys.IH_IMAGE)]
             inputs = frames.select(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
         sampler = OmegaConf.to_container(cfg.nvs.sampler, resolve=True) if cfg.nvs.get("sampler") else {}

@@ -150,11 +150,6 @@ def measure_latency(model: NVSModel, frames: TensorDict, steps=LATENCY_STEPS, gu
 
 
 # ---------------------------------------------------------------------------------- evaluation
-def _evenly_spaced(n: int, k: int | None) -> torch.Tensor:
-    k = n if k is None else min(int(k), n)
-    return torch.linspace(0, n - 1, k).round().long()
-
-
 @torch.no_grad()
 def evaluate_nvs(
     model_or_module: NVSModel | NVSModule,
@@ -206,8 +201,7 @@ def evaluate_nvs(
     train_ih = buffer.frames("train").get(keys.IH_IMAGE)
     mask = varying_pixel_mask(train_ih, mask_threshold)
     mean_ih = mean_image(train_ih)
-    frames = buffer.frames(split)
-    frames = frames[_evenly_spaced(frames.batch_size[0], max_frames)].apply(lambda x: x.as_subclass(torch.Tensor))
+    frames = buffer.spaced_frames(split, max_frames)
     lpips_fn, lpips_note = lpips_metric(device) if lpips else (None, "LPIPS not requested")
 
     gen = torch.Generator(device).manual_seed(seed)

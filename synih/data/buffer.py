@@ -185,6 +185,14 @@ class DemoBuffer:
             raise KeyError(f"{self.path}: split {split!r} is empty or missing (have {self.splits})")
         return self._frames[split]
 
+    def spaced_frames(self, split: str = "valid", count: int | None = None) -> TensorDict:
+        """``count`` frames (all if None) evenly spaced over ``split``, read into memory as plain
+        tensors: the fixed held-out set that validation, evaluation and image grids use."""
+        frames = self.frames(split)
+        n = frames.batch_size[0]
+        k = n if count is None else min(int(count), n)
+        return frames[torch.linspace(0, n - 1, k).round().long()].apply(lambda x: x.as_subclass(torch.Tensor))
+
     def episodes(self, split: str = "train") -> torch.Tensor:
         """[E, 2] flat (start, end) of each episode in ``split``."""
         return episode_bounds(self.frames(split).get(schema.EPISODE).as_subclass(torch.Tensor))

@@ -30,16 +30,14 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from diffusers.optimization import get_scheduler
-from diffusers.training_utils import EMAModel
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
 
 from synih.data.buffer import DemoBuffer
 from synih.files import atomic_path
-from synih.modules.nvs import SAMPLERS, Condition, NVSModel, autocast_dtype, load_nvs, nvs_batch, save_nvs
+from synih.modules.nvs import SAMPLERS, Condition, NVSModel, load_nvs, nvs_batch, save_nvs
 from synih.training.nvs_trainer import frame_psnr_ssim
-from synih.training.policy_trainer import Logger
+from synih.training.trainer import Logger, Trainer
 
 
 @dataclass
@@ -121,31 +119,26 @@ def initial_noise(model: NVSModel, n: int, generator: torch.Generator) -> torch.
     return torch.randn((n, *model.config.latent_shape), generator=generator)
 
 
-class StudentDistiller:
+class StudentDistiller(Trainer):
     """Training state of one distillation run in ``run_dir`` (see the module docstring)."""
 
     def __init__(self, teacher: NVSModel, config: DistillConfig, run_dir, logger: Logger | None = None):
-        self.cfg, self.run_dir, self._logger = config, Path(run_dir), logger
-        self.device = torch.device(config.device)
-        self.amp_dtype = autocast_dtype(config.amp, self.device)
-        self.teacher = teacher.to(self.device).eval().requires_grad_(False)
+        self.cfg = config
+        device = torch.device(config.device)
+        self.teacher = teacher.to(device).eval().requires_grad_(False)
         torch.manual_seed(config.seed)
-        self.student = student_from_teacher(teacher, config.student_steps).to(self.device)
+        self.student = student_from_teacher(teacher, config.student_steps).to(device)
         if self.student.vae is not None:
             self.student.vae.requires_grad_(False)
         self.trainable = [p for p in self.student.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.AdamW(self.trainable, lr=config.lr, weight_decay=0.0)
-        self.scheduler = get_scheduler("constant_with_warmup", self.optimizer, num_warmup_steps=config.warmup_steps)
-        self.ema = (EMAModel(self.trainable, decay=config.ema_max_decay, use_ema_warmup=True, power=config.ema_power)
-                    if config.use_ema else None)
-        self.step, self.train_seconds = 0, 0.0
-
-    def _autocast(self):
-        return torch.autocast(self.device.type, dtype=self.amp_dtype or torch.bfloat16, enabled=self.amp_dtype is not None)
+        super().__init__(self.trainable, run_dir, lr=config.lr, lr_schedule="constant_with_warmup",
+                         warmup_steps=config.warmup_steps, grad_clip=config.grad_clip,
+                         ema=(config.ema_max_decay, config.ema_power) if config.use_ema else None, amp=config.amp,
+                         device=device, logger=logger, tag="distill")
+        self.train_seconds = 0.0
 
     def log(self, values: dict) -> None:
-        if self._logger is not None:
-            self._logger(values, self.step)
+        self.logger(values, self.step)
 
     # --- the teacher's pairs ------------------------------------------------------------------
     @torch.no_grad()
@@ -154,7 +147,7 @@ class StudentDistiller:
         cfg, out = self.cfg, []
         for i in range(0, noise.shape[0], cfg.teacher_batch_size):
             av, _, T, fovy = (x.to(self.device) for x in nvs_batch(frames[i : i + cfg.teacher_batch_size]))
-            with self._autocast():
+            with self.autocast():
                 cond = self.teacher.encode_condition(av, T, fovy)
                 z = sampler_rollout(self.teacher, cond, noise[i : i + cfg.teacher_batch_size].to(self.device),
                                     cfg.teacher_steps, cfg.teacher_guidance, cfg.teacher_sampler, cfg.teacher_eta)
@@ -186,7 +179,7 @@ class StudentDistiller:
     def loss(self, frames: TensorDict, noise: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """MSE between the student's unrolled sampler output from ``noise`` and the teacher's latent."""
         av, _, T, fovy = (x.to(self.device) for x in nvs_batch(frames))
-        with self._autocast():
+        with self.autocast():
             cond = self.student.encode_condition(av, T, fovy)
             z = sampler_rollout(self.student, cond, noise.to(self.device), self.cfg.student_steps)
         return F.mse_loss(z.float(), target.to(self.device).float())
@@ -195,16 +188,9 @@ class StudentDistiller:
         self.student.train()
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.loss(frames, noise, target)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"distill: non-finite loss {loss.item()} at step {self.step}")
+        self.check_loss(loss)
         loss.backward()
-        if self.cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.trainable, self.cfg.grad_clip)
-        self.optimizer.step()
-        self.scheduler.step()
-        if self.ema is not None:
-            self.ema.step(self.trainable)
-        self.step += 1
+        self.optimizer_step()
         return loss.item()
 
     @torch.no_grad()
@@ -214,7 +200,7 @@ class StudentDistiller:
         scores = {"student": [], "teacher": []}
         for i in range(0, frames.batch_size[0], cfg.teacher_batch_size):
             av, ih, T, fovy = (x.to(self.device) for x in nvs_batch(frames[i : i + cfg.teacher_batch_size]))
-            with self._autocast():
+            with self.autocast():
                 preds = {
                     "student": self.student.eval().sample(av, T, fovy, generator=torch.Generator(self.device).manual_seed(0),
                                                           out_hw=tuple(ih.shape[-2:])),
@@ -254,9 +240,7 @@ class StudentDistiller:
         self.student.eval()
         scores = {}
         if cfg.val_frames and cfg.val_split in buffer.splits:
-            split = buffer.frames(cfg.val_split)
-            idx = torch.linspace(0, split.batch_size[0] - 1, min(cfg.val_frames, split.batch_size[0])).round().long()
-            scores = self.evaluate(split[idx].apply(lambda x: x.as_subclass(torch.Tensor)))
+            scores = self.evaluate(buffer.spaced_frames(cfg.val_split, cfg.val_frames))
             self.log({f"distill/val_{k}": v for k, v in scores.items()})
         extra = {"step": self.step, "train_seconds": self.train_seconds, "last_loss": last_loss, "distill": asdict(cfg),
                  **scores}

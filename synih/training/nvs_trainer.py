@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import copy
 import math
-import shutil
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -26,17 +25,14 @@ from pathlib import Path
 from typing import Literal
 
 import torch
-from diffusers.optimization import get_scheduler
-from diffusers.training_utils import EMAModel
 from tensordict import TensorDict
 from torchmetrics.functional.image import peak_signal_noise_ratio, structural_similarity_index_measure
 
 from synih.data.buffer import DemoBuffer
 from synih.images import image_grid, write_png
-from synih.modules.checkpoint import newest_readable, save_checkpoint, step_checkpoints, step_dir
 from synih.modules.lora import prepare_lora_finetune, save_lora
-from synih.modules.nvs import NVSConfig, NVSModel, autocast_dtype, load_nvs, load_zeronvs, nvs_batch, save_nvs
-from synih.training.policy_trainer import Logger
+from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, nvs_batch, save_nvs
+from synih.training.trainer import Logger, Trainer
 
 
 @dataclass
@@ -132,14 +128,12 @@ def merged_copy(model: NVSModel) -> NVSModel:
     return out.eval()
 
 
-class NVSTrainer:
+class NVSTrainer(Trainer):
     """Training state of one NVS run in ``run_dir``; see the module docstring for the layout."""
 
     def __init__(self, model: NVSModel, config: NVSTrainerConfig, run_dir, logger: Logger | None = None):
-        self.cfg, self.run_dir, self._logger = config, Path(run_dir), logger
-        self.device = torch.device(config.device)
-        self.amp_dtype = autocast_dtype(config.amp, self.device)
-        self.model = model.to(self.device)
+        self.cfg = config
+        self.model = model.to(torch.device(config.device))
         if model.vae is not None:
             model.vae.requires_grad_(False)  # ZeroNVS keeps the first stage frozen
         if config.finetune == "lora":
@@ -153,59 +147,31 @@ class NVSTrainer:
         groups = [{"params": rest, "lr": config.lr}]
         if cc:
             groups.append({"params": cc, "lr": config.lr * config.cc_projection_lr_scale})
-        self.optimizer = torch.optim.AdamW(groups, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay)
-        self.scheduler = get_scheduler(config.lr_schedule, self.optimizer, num_warmup_steps=config.warmup_steps,
-                                       num_training_steps=config.num_steps)
-        self.ema = None
-        if config.use_ema:
-            self.ema = EMAModel(list(self.trainable.values()), decay=config.ema_max_decay, use_ema_warmup=True,
-                                power=config.ema_power)
-        self.step, self.train_seconds = 0, 0.0
+        super().__init__(
+            list(self.trainable.values()), run_dir, groups=groups, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
+            lr_schedule=config.lr_schedule, warmup_steps=config.warmup_steps, num_steps=config.num_steps,
+            grad_clip=config.grad_clip, ema=(config.ema_max_decay, config.ema_power) if config.use_ema else None,
+            amp=config.amp, device=config.device, keep_checkpoints=config.keep_checkpoints, logger=logger, tag="nvs",
+        )  # fmt: skip
+        self.train_seconds = 0.0
         self.best = {"val/psnr": -math.inf, "step": -1}
         self.resume()
-
-    # --- bookkeeping --------------------------------------------------------------------------
-    def logger(self, values: dict, step: int) -> None:
-        if self._logger is not None:
-            self._logger(values, step)
-
-    def _autocast(self):
-        return torch.autocast(self.device.type, dtype=self.amp_dtype or torch.bfloat16, enabled=self.amp_dtype is not None)
 
     def _run_config(self) -> dict:
         return {"nvs": self.model.config.to_dict(), "trainer": asdict(self.cfg)}
 
-    @property
-    def checkpoint_root(self) -> Path:
-        return self.run_dir / "checkpoints"
-
-    def checkpoints(self) -> list[Path]:
-        """Complete step checkpoints, oldest first."""
-        return step_checkpoints(self.checkpoint_root)
-
     def save(self) -> Path:
         """Write a resumable checkpoint of the current step (trainable weights + training state)."""
-        path = step_dir(self.checkpoint_root, self.step)
-        state = {n: p.detach() for n, p in self.trainable.items()}
-        if self.cfg.finetune == "full":
-            state = self.model.state_dict()
-        extra = {
-            "step": self.step, "train_seconds": self.train_seconds, "best": dict(self.best),
-            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-            "ema": self.ema.state_dict() if self.ema is not None else None, "rng": torch.get_rng_state(),
-        }
-        save_checkpoint(path, state, {**self._run_config(), "step": self.step}, extra)
-        for old in self.checkpoints()[: -self.cfg.keep_checkpoints]:
-            shutil.rmtree(old, ignore_errors=True)
-        return path
+        state = self.model.state_dict() if self.cfg.finetune == "full" else {n: p.detach() for n, p in self.trainable.items()}
+        return self.save_step(state, {**self._run_config(), "step": self.step},
+                              {"train_seconds": self.train_seconds, "best": dict(self.best)})
 
     def resume(self) -> bool:
         """Load the newest checkpoint in ``run_dir`` if there is one; True if resumed."""
-        found = newest_readable(self.checkpoint_root)
+        found = self.load_newest()
         if found is None:
             return False
         path, state, config, extra = found
-        print(f"[nvs] resuming from {path}", flush=True)
         if NVSConfig.from_dict(config["nvs"]) != self.model.config or config["trainer"]["finetune"] != self.cfg.finetune:
             raise ValueError(f"NVSTrainer.resume {path}: the checkpoint's NVS config or finetune mode differs "
                              "from this run's (use a new run_dir)")
@@ -214,15 +180,8 @@ class NVSTrainer:
         if missing_trainable or getattr(result, "unexpected_keys", []):
             raise ValueError(f"NVSTrainer.resume {path}: {len(missing_trainable)} trainable tensors missing "
                              f"(e.g. {missing_trainable[:2]}), unexpected {list(result.unexpected_keys)[:2]}")
-        self.optimizer.load_state_dict(extra["optimizer"])
-        self.scheduler.load_state_dict(extra["scheduler"])
-        if self.ema is not None:
-            if extra["ema"] is None:
-                raise ValueError(f"NVSTrainer.resume {path}: saved without EMA but use_ema=True")
-            self.ema.load_state_dict(extra["ema"])
-            self.ema.to(self.device)
-        torch.set_rng_state(extra["rng"])
-        self.step, self.train_seconds = int(extra["step"]), float(extra["train_seconds"])
+        self.restore_optimisation(path, extra)
+        self.train_seconds = float(extra["train_seconds"])
         self.best = {k: float(v) if k != "step" else int(v) for k, v in extra["best"].items()}
         return True
 
@@ -230,15 +189,8 @@ class NVSTrainer:
     @contextmanager
     def ema_weights(self):
         """Temporarily swap the EMA weights into the trainable parameters."""
-        params = list(self.trainable.values())
-        if self.ema is not None:
-            self.ema.store(params)
-            self.ema.copy_to(params)
-        try:
+        with self.ema_swapped():
             yield self.model
-        finally:
-            if self.ema is not None:
-                self.ema.restore(params)
 
     def eval_model(self) -> NVSModel:
         """A plain (LoRA-merged) eval-mode copy of the model with the EMA weights."""
@@ -258,19 +210,12 @@ class NVSTrainer:
         total = 0.0
         for td in batches:
             av, ih, T, fovy = (x.to(self.device) for x in nvs_batch(td))
-            with self._autocast():
+            with self.autocast():
                 loss = self.model.training_loss(av, ih, T, fovy, generator=gen) / len(batches)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"NVSTrainer: non-finite loss {loss.item()} at step {self.step}")
+            self.check_loss(loss)
             loss.backward()
             total += loss.item()
-        if self.cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(list(self.trainable.values()), self.cfg.grad_clip)
-        self.optimizer.step()
-        self.scheduler.step()
-        if self.ema is not None:
-            self.ema.step(list(self.trainable.values()))
-        self.step += 1
+        self.optimizer_step()
         return total
 
     @torch.no_grad()
@@ -282,7 +227,7 @@ class NVSTrainer:
         preds, psnrs, ssims, losses = [], [], [], []
         for i in range(0, frames.batch_size[0], cfg.val_batch_size):
             av, ih, T, fovy = (x.to(self.device) for x in nvs_batch(frames[i : i + cfg.val_batch_size]))
-            with self._autocast():
+            with self.autocast():
                 losses.append(model.training_loss(av, ih, T, fovy, generator=gen).float() * av.shape[0])
                 pred = model.sample(av, T, fovy, num_steps=cfg.val_steps, guidance_scale=cfg.val_guidance,
                                     generator=gen, out_hw=tuple(ih.shape[-2:]))
@@ -320,9 +265,7 @@ class NVSTrainer:
             if cfg.val_split not in buffer.splits:
                 raise ValueError(f"train_nvs: buffer {buffer.path} has no {cfg.val_split!r} split for validation "
                                  f"(have {buffer.splits}); set val_every=0 to train without validation")
-            split = buffer.frames(cfg.val_split)
-            idx = torch.linspace(0, split.batch_size[0] - 1, min(cfg.val_frames, split.batch_size[0])).round().long()
-            val_frames = split[idx].apply(lambda x: x.as_subclass(torch.Tensor))
+            val_frames = buffer.spaced_frames(cfg.val_split, cfg.val_frames)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
         sampler = buffer.nvs_frames("train", batch_size=cfg.batch_size, generator=gen)
         window, n, t0 = 0.0, 0, time.perf_counter()

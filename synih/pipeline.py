@@ -342,7 +342,7 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
         from synih.training.cotrain import synthesized_in_hand
 
         kw = {k: v for k, v in synthesis_kwargs(sampler).items() if k != "compile"}
-        key = f"{synth['nvs']}-{config_hash({**sampler, 'noise': 'per_frame'})}"  # per-frame noise (NVSModule)
+        key = f"{synth['nvs']}-{config_hash({**sampler, 'noise': 'per_frame', 'calls': 'per_frame'})}"  # NVSModule's per-frame synthesis
         synth_frames = synthesized_in_hand(buffer, nvs_dir, kw, key,
                                            device=resolve_device(cfg.device))
         print(f"[policy] {synth_frames.shape[0]} synthesized in-hand training frames from {nvs_dir}")

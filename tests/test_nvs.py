@@ -105,6 +105,23 @@ def test_module_noise_per_frame_does_not_depend_on_the_batch_or_the_calls_before
     assert not torch.equal(first, second)  # one noise stream: the call order matters
 
 
+def test_module_synthesis_under_bf16_is_the_same_in_every_batch():
+    """Batched bf16 kernels round differently at each batch size; a frame is sampled alone, so
+    eight frames together equal the same frames two at a time and one at a time, bit for bit."""
+    from tensordict import TensorDict
+
+    from synih.modules.nvs import NVSModule
+
+    torch.manual_seed(1)
+    av, _, T, fovy = _batch(8)
+    module = NVSModule(_tiny(), num_steps=2, amp="bf16")
+    td = TensorDict({keys.AV_IMAGE: av, keys.T_AV_IH: T, keys.fovy_key(keys.AGENTVIEW): fovy}, batch_size=[8])
+    together = module(td.clone()).get(keys.IH_IMAGE)
+    pairs = torch.cat([module(td[i : i + 2].clone()).get(keys.IH_IMAGE) for i in range(0, 8, 2)])
+    alone = torch.cat([module(td[i : i + 1].clone()).get(keys.IH_IMAGE) for i in range(8)])
+    assert torch.equal(together, alone) and torch.equal(pairs, alone)
+
+
 def test_paper_size_forward_on_meta_device():
     """zeronvs preset: the tensor counts of the released checkpoint and the 256 px / 32x32x4 shapes."""
     with torch.device("meta"):

@@ -570,17 +570,19 @@ class NVSModule(TensorDictModuleBase):
 
     Reads keys.AV_IMAGE (uint8 [..., 3, H, W]), keys.T_AV_IH ([..., 4, 4], OpenCV) and
     keys.fovy_key(keys.AGENTVIEW) ([..., 1] radians); writes keys.IH_IMAGE (uint8
-    [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims (flattened
-    into one model batch). Runs under no_grad on the model's device; outputs go back to the
-    input's device. ``seed`` fixes the sampling noise: with ``per_frame_noise`` (default) each
-    frame's noise comes from a generator seeded by ``seed`` and that frame's inputs, so its
-    synthesis does not depend on the batch it is in or on the calls before (an evaluation's
-    result does not depend on how many env workers share a query); otherwise one noise stream.
+    [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims. Runs under
+    no_grad on the model's device; outputs go back to the input's device. ``seed`` fixes the
+    sampling noise: with ``per_frame_noise`` (default) each frame's noise comes from a generator
+    seeded by ``seed`` and that frame's inputs, and each frame is sampled in a model call of its
+    own (batched kernels round differently at each batch size), so its synthesis does not depend
+    on the batch it is in or on the calls before (an evaluation's result does not depend on how
+    many env workers share a query); otherwise the frames go in one model batch with one noise
+    stream (faster where batching pays, e.g. offline on a GPU).
 
     Speed settings (each validated here, resolved on the device the model runs on):
     ``guidance_steps``: CFG only on the first k steps / a fraction (``NVSModel.guided_steps``).
     ``amp``: "none", "bf16", "fp16" or "auto" = the device's fast low precision (bf16 on CUDA
-    with bf16 and on AMX CPUs, fp16 on other CUDA GPUs), kept only if the first batch sampled
+    with bf16 and on AMX CPUs, fp16 on other CUDA GPUs), kept only if the first frame sampled
     with it matches fp32 within ``amp_tolerance_db`` PSNR (``amp_check`` records the probe);
     None keeps ``amp_dtype``. ``attention``: "sdpa" (diffusers' default ``AttnProcessor2_0``,
     torch's fused scaled_dot_product_attention) or "eager" (``AttnProcessor``), for UNet and VAE.
@@ -657,7 +659,7 @@ class NVSModule(TensorDictModuleBase):
             return self.model.sample(img, pose, fov, generator=generator, out_hw=self.out_hw, **self.sample_kwargs)
 
     def _resolve_auto_amp(self, img, pose, fov) -> None:
-        """amp="auto": sample this batch in fp32 and in the fast dtype with the same noise; keep the
+        """amp="auto": sample this frame in fp32 and in the fast dtype with the same noise; keep the
         fast dtype only if the outputs agree within ``amp_tolerance_db`` PSNR (uint8 images)."""
         self._amp_auto = False
         cand = self.fast_amp_dtype(img.device)
@@ -705,10 +707,16 @@ class NVSModule(TensorDictModuleBase):
         if tuple(fov.shape[: len(lead)]) != tuple(lead) or fov.numel() != n:
             raise ValueError(f"NVSModule: {k_fov} {tuple(fov.shape)} must be [..., 1] with leading dims {tuple(lead)}")
         img, pose, fov = img.reshape(n, *img.shape[-3:]).to(dev), pose.reshape(n, 4, 4).to(dev), fov.reshape(n).to(dev)
-        if self._amp_auto:
-            self._resolve_auto_amp(img, pose, fov)
-        gen = frame_generators(self.seed, img, pose, fov) if self.per_frame_noise and self.seed is not None else self._gen()
-        out = self._sample(img, pose, fov, gen, self.amp_dtype)
+        if self._amp_auto:  # probed on the first frame alone: the choice must not depend on the batch
+            self._resolve_auto_amp(img[:1], pose[:1], fov[:1])
+        if self.per_frame_noise and self.seed is not None:
+            # One model call per frame: batched kernels round differently at each batch size (up
+            # to a grey level here), so only a frame sampled alone is the same in every batch.
+            gens = frame_generators(self.seed, img, pose, fov)
+            out = torch.cat([self._sample(img[i : i + 1], pose[i : i + 1], fov[i : i + 1], [gens[i]], self.amp_dtype)
+                             for i in range(n)]) if n else self._sample(img, pose, fov, gens, self.amp_dtype)
+        else:
+            out = self._sample(img, pose, fov, self._gen(), self.amp_dtype)
         tensordict.set(self.out_keys[0], out.reshape(*lead, *out.shape[-3:]).to(out_dev))
         return tensordict
 

@@ -8,10 +8,12 @@ timed steps after two warm-up steps, on random inputs of the right shapes (speed
 on content). Variants, each on a freshly built trainer, interleaved over ``--repeats``
 rounds so that load drift hits all of them alike:
 
-- ``today``: the settings the pipeline uses (the profile's autocast: policy bf16, NVS amp "auto");
+- ``today``: the settings the pipeline uses (the profile's autocast: policy bf16, NVS amp "auto";
+  fused AdamW);
 - ``fp32``: autocast off;
 - ``channels_last``: the model's 4-D weights (and so its conv activations) in NHWC;
-- ``fused adamw``: ``torch.optim.AdamW(fused=True)`` instead of the default for-each kernel;
+- ``foreach adamw``: ``torch.optim.AdamW(foreach=True)`` instead of the fused kernel the
+  trainers use (the fused one measured 0.82x on the NVS step, 0.97x on the policy step);
 - ``compile`` (with ``--compile``): ``torch.compile`` of the policy / the NVS UNet; its one-time
   compile seconds are reported apart.
 
@@ -35,7 +37,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from synih import keys  # noqa: E402
 
-VARIANTS = ("today", "fp32", "channels_last", "fused adamw")
+VARIANTS = ("today", "fp32", "channels_last", "foreach adamw")
 
 
 def profile_config(overrides=("task=lift", "views=av_gtih")):
@@ -101,9 +103,9 @@ def apply(variant: str, trainer, model, compile_s: list) -> None:
 
     if variant == "channels_last":
         model.to(memory_format=torch.channels_last)
-    elif variant == "fused adamw":
+    elif variant == "foreach adamw":
         opt = trainer.optimizer
-        trainer.optimizer = torch.optim.AdamW(opt.param_groups, fused=True)
+        trainer.optimizer = torch.optim.AdamW(opt.param_groups, foreach=True)
         trainer.scheduler = get_scheduler("constant", trainer.optimizer)
     elif variant == "compile":
         t0 = time.perf_counter()

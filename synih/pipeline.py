@@ -613,6 +613,16 @@ def check_config(cfg: DictConfig) -> None:
         _setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
 
 
+def default_threads(concurrent: int = 1, cores: int | None = None) -> int:
+    """torch threads of a job when ``threads`` is null: half the cores, shared by the jobs the
+    launcher runs at once. All-core threads collapse when another job shares the cores (2 cores,
+    policy training, bench/cpu_threads.py: 0.17 s/step alone but 0.71 beside a second such job,
+    against 0.22 and 0.28 with one thread), so two jobs of this size fill a machine without
+    oversubscribing it."""
+    cores = cores or os.cpu_count() or 1
+    return max(1, cores // (2 * max(1, concurrent)))
+
+
 def launcher_slot() -> tuple[int, int]:
     """(this job's number, how many jobs run at once on this machine): (0, 1) for a single run or
     a sequential sweep; under ``hydra/launcher=joblib`` the launcher's ``n_jobs`` (-1: one per
@@ -666,7 +676,7 @@ def run(cfg: DictConfig) -> None:
     if multiprocessing.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
         multiprocessing.set_start_method("spawn", force=True)  # a joblib (loky) worker: our workers are plain spawns
     slot, concurrent = launcher_slot()
-    torch.set_num_threads(int(cfg.get("threads") or max(1, (os.cpu_count() or 1) // concurrent)))
+    torch.set_num_threads(int(cfg.get("threads") or default_threads(concurrent)))
     if cfg.device == "auto" and concurrent > 1 and torch.cuda.device_count() > 1:
         torch.cuda.set_device(slot % torch.cuda.device_count())  # concurrent local jobs spread over the GPUs
     os.environ.setdefault("MUJOCO_GL", "egl")

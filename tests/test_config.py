@@ -113,3 +113,9 @@ def test_cli_refuses_demonstrations_of_another_task(tmp_path):
     assert last == (f"error: {demos}: holds Lift demonstrations (data.attrs['env_args'].env_name), but task=can runs"
                     " PickPlaceCan; move the file away or point data.root elsewhere")
     assert demos.read_bytes() == before and sorted(p.name for p in (tmp_path / "can").iterdir()) == ["demos.hdf5"]
+
+
+def test_default_threads_leave_room_for_a_second_job():
+    from synih.pipeline import default_threads
+
+    assert [default_threads(1, 2), default_threads(1, 16), default_threads(2, 16), default_threads(4, 2)] == [1, 8, 4, 1]

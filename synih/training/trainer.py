@@ -49,8 +49,10 @@ class Trainer:
             raise ValueError(f"{type(self).__name__}: no parameters to train")
         if groups is not None and {id(p) for g in groups for p in g["params"]} != {id(p) for p in self.params}:
             raise ValueError(f"{type(self).__name__}: the parameter groups must hold exactly the trained parameters")
+        # The fused kernel: same update, one pass over all tensors (NVS step 0.82x, policy 0.97x on
+        # the CPU, bench/train_speed.py); deterministic on a given machine.
         self.optimizer = torch.optim.AdamW(groups if groups is not None else self.params, lr=lr, betas=tuple(betas),
-                                           weight_decay=weight_decay)
+                                           weight_decay=weight_decay, fused=self.device.type in ("cpu", "cuda"))
         self.scheduler = get_scheduler(lr_schedule, self.optimizer, num_warmup_steps=warmup_steps,
                                        num_training_steps=num_steps)
         self.ema = EMAModel(self.params, decay=ema[0], use_ema_warmup=True, power=ema[1]) if ema else None

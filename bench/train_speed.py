@@ -31,8 +31,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling bench scripts
 
 import torch  # noqa: E402
+from policy_speed import make_batch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 from synih import keys  # noqa: E402
@@ -48,15 +50,6 @@ def profile_config(overrides=("task=lift", "views=av_gtih")):
         return compose(config_name="config", overrides=list(overrides))
 
 
-def random_policy_batch(cfg, b: int) -> TensorDict:
-    t, (h, w) = cfg.obs_horizon, cfg.image_size
-    data = {k: torch.randint(0, 256, (b, t, 3, h, w), dtype=torch.uint8) for k in cfg.image_keys}
-    for k, d in ((keys.EEF_POS, 3), (keys.EEF_QUAT, 4), (keys.GRIPPER_QPOS, 2)):
-        data[k] = torch.randn(b, t, d)
-    data[keys.ACTION] = torch.rand(b, cfg.pred_horizon, cfg.action_dim) * 2 - 1
-    return TensorDict(data, batch_size=[b])
-
-
 def policy_trainer(variant: str, tmp: str):
     """The CPU profile's dual-view policy and its trainer (``train.py`` settings)."""
     import dataclasses
@@ -68,7 +61,7 @@ def policy_trainer(variant: str, tmp: str):
     cfg = profile_config()
     policy_cfg, trainer_cfg = policy_configs(cfg)
     torch.manual_seed(0)
-    batch = random_policy_batch(policy_cfg, int(cfg.policy.batch_size))
+    batch = make_batch(policy_cfg, int(cfg.policy.batch_size))
     policy = VisuomotorPolicy(policy_cfg).fit_normalizers(batch)
     trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, bf16=trainer_cfg.bf16 and variant != "fp32")
     return PolicyTrainer(policy, trainer_cfg, tmp), policy, batch

@@ -32,7 +32,6 @@ where the variants' synthesizers differ, and ``nvs_grid.png`` if the sweep has a
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import re
@@ -327,98 +326,10 @@ def result_rows(jobs: list[Job], root: Path) -> list[dict]:
     return rows
 
 
-def _pm(mean, std) -> str:
-    return "–" if mean is None else f"{mean:.2f} ± {std:.2f}"
-
-
 def extra_overrides(ablation: Ablation, row: dict) -> list[str]:
     """The overrides a row's job ran with beyond its variant's (e.g. ``eval.num_seeds=10``)."""
     own = {override_key(o) for o in ablation.variants.get(row["variant"], ())}
     return [o for o in row["overrides"] if override_key(o) not in own]
-
-
-def format_table(ablation: Ablation, rows: list[dict]) -> str:
-    """Markdown: one row per job, success (direct, two-stage) and the NVS metrics where present."""
-    pose = ablation.plot == "line"
-    head = ["variant", "views"] + (["rotation (deg)", "translation (mm)"] if pose else [])
-    head += ["success", "two-stage", "NVS PSNR / SSIM", "NVS ms/frame"]
-    extra = {r["job"]: extra_overrides(ablation, r) for r in rows}
-    common = [o for o in next(iter(extra.values()), []) if all(o in e for e in extra.values())]
-    extra = {job: [o for o in e if o not in common] for job, e in extra.items()}
-    head += ["other overrides"] if any(extra.values()) else []
-    lines = [f"**{ablation.title}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = [r["variant"], r["label"]]
-        if pose:
-            cells += ["–" if r[k] is None else f"{r[k]:g}" for k in ("rot_deg", "trans_mm")]
-        cells += [_pm(r["success_mean"], r["success_std"]), _pm(r["two_stage_mean"], r["two_stage_std"]),
-                  "–" if r["psnr"] is None else f"{r['psnr']:.2f} dB / {r['ssim']:.3f}",
-                  "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"]
-        cells += [" ".join(f"`{o}`" for o in extra[r["job"]]) or "–"] if any(extra.values()) else []
-        lines.append("| " + " | ".join(cells) + " |")
-    sizes = sorted({(r["seeds"], r["repeats"]) for r in rows})
-    lines += ["", "success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sizes)]
-    lines += [f"every job ran with {' '.join(f'`{o}`' for o in common)}"] if common else []
-    return "\n".join(lines)
-
-
-CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_stage_mean", "two_stage_std", "psnr", "ssim",
-              "psnr_mask", "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r[k] is None else " ".join(r[k]) if k == "overrides" else r[k] for k in CSV_FIELDS})
-
-
-def bar_values(rows: list[dict]) -> tuple[list[str], list[str], dict]:
-    """(groups = view-config columns, series = variants, {(group, variant): (mean, std)}); the
-    columns in the results table's order (by in-hand source, a two-stage column after its view's)."""
-    from synih.report import SOURCE_ORDER
-
-    values, order = {}, {}
-    for r in rows:
-        key = (SOURCE_ORDER.get(r.get("source"), 1), r["label"])
-        values[(r["label"], r["variant"])] = (r["success_mean"], r["success_std"])
-        order[r["label"]] = (*key, 0)
-        if r["two_stage_mean"] is not None:
-            values[(f"{r['label']} (two-stage)", r["variant"])] = (r["two_stage_mean"], r["two_stage_std"])
-            order[f"{r['label']} (two-stage)"] = (*key, 1)
-    groups = sorted(order, key=order.get)
-    series = list(dict.fromkeys(r["variant"] for r in rows))
-    return groups, series, values
-
-
-def line_plot(ablation: Ablation, rows: list[dict], path: Path) -> None:
-    """Success (mean ± std over repeats) vs rotation error (translation 0) and vs translation
-    error (rotation 0), direct and two-stage protocols."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from synih.report import save_figure
-
-    rows = [r for r in rows if r["rot_deg"] is not None]
-    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4), sharey=True)
-    for ax, (x_key, other, xlabel) in zip(axes, (("rot_deg", "trans_mm", "rotation error (deg)"),
-                                                 ("trans_mm", "rot_deg", "translation error (mm)"))):
-        sweep = sorted((r for r in rows if r[other] == 0), key=lambda r: r[x_key])
-        x = [r[x_key] for r in sweep]
-        for mean, std, label in (("success_mean", "success_std", "direct"),
-                                 ("two_stage_mean", "two_stage_std", "two-stage")):
-            if sweep and all(r[mean] is not None for r in sweep):
-                ax.errorbar(x, [r[mean] for r in sweep], yerr=[r[std] for r in sweep], marker="o", capsize=3, label=label)
-        ax.set_xlabel(xlabel)
-        ax.set_ylim(0, 1.05)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("success rate")
-    axes[1].legend(fontsize=8)
-    fig.suptitle(ablation.title, fontsize=10)
-    save_figure(fig, path)
 
 
 def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 8) -> Path:
@@ -448,45 +359,26 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
 
 
 def report(ablation: Ablation, jobs: list[Job], root: Path) -> list[Path]:
-    """Write ``root/results.md``, ``results.csv`` and ``results.png`` from the jobs' results."""
-    from synih.report import grouped_bars
+    """Write ``root/results.md``, ``results.csv`` and ``results.png`` (and ``nvs_metrics.png``
+    where the synthesizers differ) from the jobs' results (tables and charts: synih.report)."""
+    from synih import report as rep
 
     rows = result_rows(jobs, root)
     if not rows:
         raise FileNotFoundError(f"ablation {ablation.name}: no results.json under {root}/<job>/ yet")
-    table = format_table(ablation, rows)
+    pose = ablation.plot == "line"
+    table = rep.sweep_table(rows, ablation.title, {r["job"]: extra_overrides(ablation, r) for r in rows}, pose)
     write_text(root / "results.md", table + "\n")
-    write_csv(rows, root / "results.csv")
-    if ablation.plot == "line":
-        line_plot(ablation, rows, root / "results.png")
+    rep.write_sweep_csv(rows, root / "results.csv")
+    if pose:
+        rep.pose_error_plot(rows, root / "results.png", ablation.title)
     else:
-        grouped_bars(*bar_values(rows), root / "results.png", title=ablation.title)
+        rep.grouped_bars(*rep.sweep_bars(rows), root / "results.png", title=ablation.title)
     written = [root / "results.md", root / "results.csv", root / "results.png"]
-    if nvs_plot(ablation, rows, root / "nvs_metrics.png"):
+    if rep.synthesizer_plot(rows, root / "nvs_metrics.png", ablation.title):
         written.append(root / "nvs_metrics.png")
     print(table)
     return written
-
-
-def nvs_plot(ablation: Ablation, rows: list[dict], path: Path) -> bool:
-    """Where the variants' synthesizers differ: held-out PSNR per variant (whole frame, pixels
-    that vary) next to the mean-training-image baseline. Returns whether it wrote ``path``."""
-    from synih.report import grouped_bars
-
-    by_variant = {r["variant"]: r for r in rows if r["psnr"] is not None}
-    if len({round(r["psnr"], 4) for r in by_variant.values()}) < 2:
-        return False
-    groups, values = ["whole frame", "varying pixels"], {}
-    for variant, r in by_variant.items():
-        values[(groups[0], variant)], values[(groups[1], variant)] = (r["psnr"], 0.0), (r["psnr_mask"] or 0.0, 0.0)
-    base = next(iter(by_variant.values()))
-    series = list(by_variant)
-    if base["mean_ih_psnr"] is not None:
-        series.append("mean training IH (baseline)")
-        values[(groups[0], series[-1])] = (base["mean_ih_psnr"], 0.0)
-        values[(groups[1], series[-1])] = (base["mean_ih_psnr_mask"] or 0.0, 0.0)
-    grouped_bars(groups, series, values, path, ylabel="held-out PSNR (dB)", title=ablation.title, ylim=None)
-    return True
 
 
 # ------------------------------------------------------------------------------------ entry

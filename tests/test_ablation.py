@@ -24,7 +24,6 @@ from synih.ablate import (
     Ablation,
     Job,
     available,
-    bar_values,
     compose_config,
     is_done,
     load_ablation,
@@ -36,6 +35,7 @@ from synih.envs import EnvConfig, make_env
 from synih.evaluate import build_results, write_results
 from synih.geometry import check_se3, invert_se3
 from synih.modules.nvs import NVSConfig, NVSModel, save_nvs
+from synih.report import sweep_bars
 from synih.transforms import PerturbPose, SynthesizeInHand
 
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
@@ -296,7 +296,7 @@ def test_view_sweep_report_has_grouped_bars_per_view_config(tmp_path):
     table = (tmp_path / "results.md").read_text()
     assert "| crop0.8 | AV | 0.50 ± 0.50 | – | – | – |" in table
     assert "| crop1.0 | AV+Syn-IH | 0.00 ± 0.00 | 0.50 ± 0.50 | 19.00 dB / 0.700 | 3.0 |" in table
-    groups, series, values = bar_values(_rows(ablation, tmp_path))
+    groups, series, values = sweep_bars(_rows(ablation, tmp_path))
     assert groups == ["AV", "AV+Syn-IH", "AV+Syn-IH (two-stage)"] and series == ["crop0.8", "crop1.0"]
     assert values[("AV", "crop1.0")] == (1.0, 0.0) and ("AV+Syn-IH", "crop0.8") not in values
     assert_png(tmp_path / "results.png")

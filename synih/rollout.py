@@ -278,7 +278,12 @@ class _Runner:
 
     def _build(self) -> None:
         parallel = self.workers > 1
-        base = ParallelEnv(self.workers, self.base_fn, mp_start_method="spawn") if parallel else self.base_fn()
+        # TorchRL's ParallelEnv resets this process's torch threads at start and close (close: to
+        # those at torchrl's import); the policy and the synthesizer keep the run's own count, or
+        # their float sums round differently after the first parallel evaluation.
+        self._threads = torch.get_num_threads()
+        base = (ParallelEnv(self.workers, self.base_fn, mp_start_method="spawn", num_threads=self._threads)
+                if parallel else self.base_fn())
         self.recorder = FrameRecorder(self.panels) if self.panels else None
         self.env = make_eval_env(self.policy, base, self.in_hand_factory, self.recorder)
         if parallel:  # started after the transforms are attached, as a first reset would
@@ -323,6 +328,8 @@ class _Runner:
             if not self.crashed():
                 raise
             self.env.base_env.is_closed = True  # torchrl's shutdown refuses a dead worker: end them here
+        finally:
+            torch.set_num_threads(self._threads)
         for p in self._procs:
             try:
                 if p.is_alive():

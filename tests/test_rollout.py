@@ -271,8 +271,14 @@ def test_trial_queue_gives_every_trial_the_outcome_it_has_alone(views):
     cfg = env_config() if views == "av_gtih" else EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,))
     factory = tiny_diffusion if views == "av_synih" else None  # stochastic: its noise must not depend on batching
     seeds = [0, 1, 2, 3, 4]
-    queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift,
-                             in_hand_transform_factory=factory)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # not torchrl's import-time count, which its ParallelEnv restores on close
+    try:
+        queued = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=2, env_fn=noise_outcome_lift,
+                                 in_hand_transform_factory=factory)
+        assert torch.get_num_threads() == 2  # the ParallelEnv left this process's thread count alone
+    finally:
+        torch.set_num_threads(threads)
     serial = evaluate_policy(policy, cfg, seeds, repeats=2, max_steps=8, workers=1, env_fn=noise_outcome_lift,
                              in_hand_transform_factory=factory)
     assert queued.errors == [] and serial.errors == []

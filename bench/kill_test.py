@@ -34,8 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-CKPT_EVERY, TRAIN_STEPS = 30, 300
-BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", "collect.num_demos=20", "collect.commit_every_s=3",
+CKPT_EVERY, TRAIN_STEPS, DEMOS = 30, 300, 20
+BASE = ["profile=smoke", "logger=csv", "threads=1", "eval.workers=1", f"collect.num_demos={DEMOS}", "collect.commit_every_s=3",
         f"nvs.train.num_steps={TRAIN_STEPS}", f"nvs.train.checkpoint_every={CKPT_EVERY}", "nvs.train.val_every=150",
         "nvs.train.log_every=1", f"policy.train.num_steps={TRAIN_STEPS}", f"policy.train.checkpoint_every={CKPT_EVERY}",
         "policy.train.val_every=150", "policy.train.log_every=1"]  # every stage: the same data and models
@@ -156,7 +156,7 @@ def done(stage: str, root: Path) -> bool:
         from synih.data.validate import validate_dataset
 
         path = root / "lift" / "demos.hdf5"
-        return path.exists() and len(validate_dataset(path)["demos"]) >= 20
+        return path.exists() and len(validate_dataset(path)["demos"]) >= DEMOS
     if stage in ("nvs", "policy"):
         return any((root / "artifacts" / stage).glob("*/DONE"))
     return False  # an evaluation with synthesis and a deployment always run anew

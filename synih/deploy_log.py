@@ -160,22 +160,26 @@ def read_columns(path, warn: bool = True) -> dict[str, np.ndarray]:
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]} if chunks else {}
 
 
-def read_meta(path) -> dict:
-    """{"meta", "steps", "stop_reason", "final", "shapes"} of a log. A log without an end record
-    (still running, or killed) has stop_reason "no end record (running or killed)"."""
-    path, head = _check(path)
-    cols = read_columns(path, warn=False)
+def _summary(path: Path, head: dict, cols: dict[str, np.ndarray]) -> dict:
     end = _read_json(path / "end.json") if (path / "end.json").exists() else None
-    steps = len(cols["step"]) if cols else 0
-    return {"meta": head["meta"], "steps": steps,
+    return {"meta": head["meta"], "steps": len(cols["step"]) if cols else 0,
             "stop_reason": end["stop_reason"] if end else "no end record (running or killed)",
             "final": end["final"] if end else {}, "shapes": {k: tuple(a.shape[1:]) for k, a in cols.items()}}
 
 
+def read_meta(path) -> dict:
+    """{"meta", "steps", "stop_reason", "final", "shapes"} of a log. A log without an end record
+    (still running, or killed) has stop_reason "no end record (running or killed)"."""
+    path, head = _check(path)
+    return _summary(path, head, read_columns(path, warn=False))
+
+
 def summarize_log(path) -> dict:
-    """Counts and mean timings of a log (what ``python -m synih.deploy replay`` prints)."""
-    info = read_meta(path)
+    """Counts and mean timings of a log (what ``python -m synih.deploy replay`` prints); the log
+    is read once."""
+    path, head = _check(path)
     cols = read_columns(path)
+    info = _summary(path, head, cols)
     get = lambda k: cols.get(k, np.zeros(0))  # noqa: E731
     n = info["steps"]
     return {"steps": n, "queries": int(get("queried").sum()), "synthesized": int(get("synth/valid").sum()),

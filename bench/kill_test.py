@@ -136,7 +136,7 @@ def state_ok(stage: str, root: Path, run: str, last: int) -> tuple[bool, int | N
     if stage in ("nvs", "policy"):
         return checkpoints_ok(root, stage, last)
     if stage == "eval":
-        for p in list((root / "artifacts" / "policy").glob("*/evals/*.json")) + list((root / "runs").glob("*/results.json")):
+        for p in list((root / "artifacts" / "eval").glob("*/*.json")) + list((root / "runs").glob("*/results.json")):
             try:
                 json.loads(p.read_text())
             except ValueError as e:

@@ -10,7 +10,7 @@ defaults:
   - logger: wandb
   - profile: cpu
 
-stage: all            # collect | nvs | policy | eval | all (all: run each stage whose artifact is missing)
+stage: all            # collect | nvs | distill | policy | eval | curve | all (all: run each stage whose artifact is missing)
 seed: 0
 device: auto          # auto -> cuda if available, else cpu
 threads: null         # torch CPU threads (null: half the cores, shared between the jobs hydra/launcher=joblib runs at once; all cores collapse 4x beside another job)
@@ -54,6 +54,7 @@ policy:              # the policy architecture (PolicyConfig) + its training; pa
     lr: 1.0e-4
     warmup_steps: 500
     checkpoint_every: 5000
+    keep_checkpoints: 2   # step checkpoints kept (the newest); more for stage=curve, which evaluates each
     val_every: 2000
     log_every: 100
     synth_ih_prob: 0.0  # > 0 (beyond the paper; set results.arm): swap a window's in-hand images for the synthesizer's with this probability

@@ -78,16 +78,28 @@ class Artifact:
     def done(self) -> bool:
         return (self.dir / "DONE").exists()
 
+    def lock(self):
+        """The entry's exclusive lock (``file_lock``): hold it to check ``done`` and build."""
+        return file_lock(self.dir.parent / f"{self.hash}.lock", f"the {self.kind} artifact {self.hash}")
+
+    def open(self) -> Path:
+        """Create the entry's directory with its ``spec.json`` (under the lock, before building)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_json(self.dir / "spec.json", self.spec)
+        return self.dir
+
+    def commit(self) -> None:
+        """Mark the entry built: its ``DONE`` marker, written last."""
+        (self.dir / "DONE").touch()
+
     def build(self, fn: Callable[[Path], Any], force: bool = False) -> tuple[Path, bool]:
         """Run ``fn(dir)`` unless the entry is built; returns (dir, built_now). Safe under
         concurrent callers: the second waits on the lock, then finds the entry built."""
-        with file_lock(self.dir.parent / f"{self.hash}.lock", f"the {self.kind} model {self.hash}"):
+        with self.lock():
             if self.done and not force:
                 return self.dir, False
-            self.dir.mkdir(parents=True, exist_ok=True)
-            write_json(self.dir / "spec.json", self.spec)
-            fn(self.dir)
-            (self.dir / "DONE").touch()
+            fn(self.open())
+            self.commit()
             return self.dir, True
 
 

@@ -26,7 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 
 log = logging.getLogger("synih")
 
-STAGES = ("collect", "nvs", "distill", "policy", "eval", "all")
+STAGES = ("collect", "nvs", "distill", "policy", "eval", "curve", "all")
 
 
 def demos_path(cfg: DictConfig) -> Path:
@@ -285,11 +285,15 @@ def synth_ih_prob(cfg: DictConfig, cameras: tuple[str, ...]) -> float:
     return float(cfg.policy.train.get("synth_ih_prob") or 0.0) if keys.EYE_IN_HAND in cameras else 0.0
 
 
+CHECKPOINT_KEYS = ("checkpoint_every", "keep_checkpoints")  # when a run writes checkpoints and how many it keeps
+
+
 def policy_spec(cfg: DictConfig, cameras: tuple[str, ...], data_fp: dict, synth: dict | None = None) -> dict:
     """What a policy artifact's hash covers. ``synth``: the synthesizer whose in-hand views it
     trained on (synth_ih_prob > 0); the setting at its default 0 leaves the hash as it was."""
     policy = _plain(cfg.policy)
-    policy["train"].pop("synth_ih_prob", None)
+    for key in ("synth_ih_prob", *CHECKPOINT_KEYS):  # the synthesizer is in ``synth``; checkpoints do not change the model
+        policy["train"].pop(key, None)
     spec = {"task": cfg.task.name, "data": data_fp, "cameras": list(cameras),
             "backbone": _plain(cfg.backbone), "policy": policy, "pred_horizon": cfg.task.pred_horizon,
             "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
@@ -378,91 +382,160 @@ def run_dir() -> Path:
         return Path("outputs")
 
 
-def stage_eval(cfg: DictConfig) -> Path:
-    """Evaluate ``views`` on the protocol's seeds; writes ``results.json`` in the run directory."""
+def eval_env_config(cfg: DictConfig):
+    """The evaluation's ``EnvConfig``: the task's env rendering the view config's cameras, with
+    the evaluation's episode limit; its ``seed`` fixes the model (object sizes) of every trial."""
     from synih.envs import EnvConfig
-    from synih.evaluate import build_results, eval_seeds, write_results
-    from synih.report import bar_chart, format_results, log_results, publish
+
+    return EnvConfig(env_name=cfg.task.env_name, robot=cfg.task.robot, image_size=int(cfg.env.image_size),
+                     render_cameras=tuple(cfg.views.render_cameras), horizon=int(cfg.eval.max_steps),
+                     control_freq=int(cfg.env.control_freq), cheap_render=bool(cfg.env.cheap_render),
+                     seed=int(cfg.eval.seed_start))
+
+
+def eval_trials(cfg: DictConfig) -> dict:
+    """The trials every view config runs (the same seeds for all) and how: ``evaluate_policy`` kwargs."""
+    from synih.evaluate import eval_seeds
+
+    return dict(seeds=eval_seeds(int(cfg.eval.num_seeds), int(cfg.eval.seed_start)), repeats=int(cfg.eval.repeats),
+                max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers), retries=int(cfg.eval.retries))
+
+
+def in_hand_transform(cfg: DictConfig):
+    """The factory of the view config's in-hand source transform at evaluation: synthesis (where
+    ``views.in_hand_source`` is nvs), then calibration noise on T_AV->IH (``eval.pose_noise``);
+    None where the env renders what the policy reads."""
+    transform = None
+    if cfg.views.in_hand_source == "nvs":
+        transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
+    return with_pose_noise(cfg, transform)
+
+
+def evaluate(cfg: DictConfig, policy_id: str, policy, transform, label: str, videos: bool = False):
+    """One evaluation of ``policy`` (a directory or a policy) on the evaluation's trials; without
+    synthesis it is cached (:func:`synih.eval_cache.evaluate_cached`) under ``policy_id``."""
+    from synih.eval_cache import evaluate_cached
     from synih.rollout import evaluate_policy
 
-    views = cfg.views.name
-    seeds = eval_seeds(int(cfg.eval.num_seeds), int(cfg.eval.seed_start))
-    size = int(cfg.env.image_size)
-    env_cfg = EnvConfig(env_name=cfg.task.env_name, robot=cfg.task.robot, image_size=size,
-                        render_cameras=tuple(cfg.views.render_cameras), horizon=int(cfg.eval.max_steps),
-                        control_freq=int(cfg.env.control_freq), cheap_render=bool(cfg.env.cheap_render),
-                        seed=int(cfg.eval.seed_start))
-    kw = dict(seeds=seeds, repeats=int(cfg.eval.repeats), max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers),
-              retries=int(cfg.eval.retries))
+    kw = {**eval_trials(cfg), "progress": f"{sweep_position()}{label}"}
+    if videos:
+        kw.update(videos=int(cfg.eval.videos), video_dir=run_dir() / "videos")
+    if transform is None:
+        return evaluate_cached(cfg.artifacts.root, policy_id, policy, eval_env_config(cfg), **kw)
+    return evaluate_policy(policy, eval_env_config(cfg), in_hand_transform_factory=transform, **kw)
+
+
+@dataclasses.dataclass
+class EvalRun:
+    """What the evaluation of one view config ran: the view config's own trials (``direct``), the
+    AV-only policy's (``av_only``, for the two-stage protocol of a synthesized view) and the
+    synthesizer's held-out metrics with its measured ms/frame (``nvs``)."""
+
+    direct: Any
+    av_only: Any = None
+    nvs: dict | None = None
+
+
+def run_evaluations(cfg: DictConfig) -> EvalRun:
+    """Train or reuse every model the view config needs, then run its evaluations."""
+    views, task = cfg.views.name, cfg.task.name
     policy_dir = stage_policy(cfg)
-    nvs_metrics, av_only, transform = None, None, None
+    run = EvalRun(direct=None)
     if cfg.views.in_hand_source == "nvs":
-        nvs_dir = synthesizer_dir(cfg)
-        nvs_metrics = nvs_offline_metrics(cfg, nvs_dir)
-        transform = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
-        av_only = evaluate_cached(stage_policy(cfg, av_only_cameras(cfg)), env_cfg,
-                                  {**kw, "progress": f"{sweep_position()}eval {cfg.task.name} AV-only"})
-    transform = with_pose_noise(cfg, transform)  # calibration error on T_AV->IH (eval.pose_noise)
+        run.nvs = nvs_offline_metrics(cfg, synthesizer_dir(cfg))
+        av_dir = stage_policy(cfg, av_only_cameras(cfg))
+        run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
+    transform = in_hand_transform(cfg)
     t0 = time.time()
-    label = f"{sweep_position()}eval {cfg.task.name} {views}"
-    if transform is None:  # no synthesis: the trials are the policy's own, kept for the next job on these seeds
-        direct = evaluate_cached(policy_dir, env_cfg, {**kw, "progress": label}, videos=int(cfg.eval.videos),
-                                 video_dir=run_dir() / "videos")
-    else:
-        direct = evaluate_policy(policy_dir, env_cfg, in_hand_transform_factory=transform, videos=int(cfg.eval.videos),
-                                 video_dir=run_dir() / "videos", progress=label, **kw)
-    errored = f", {len(direct.errors)} trials errored (crashed workers)" if direct.errors else ""
-    print(f"[eval] {views}: {len(seeds)} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
-    if transform is not None:
-        nvs_metrics["ms_per_frame"] = transform.ms_per_frame()
-    results = build_results(cfg.task.name, views, cfg.backbone.name, seeds, direct.success,
-                            av_only=av_only.success if av_only else None, nvs=nvs_metrics, errors=direct.errors,
-                            av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
-                            profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
-                            label=cfg.views.get("label", views), policy_cameras=list(cfg.views.policy_cameras),
-                            **pose_noise_fields(cfg))
+    run.direct = evaluate(cfg, policy_dir.parent.name, policy_dir, transform, f"eval {task} {views}", videos=True)
+    errored = f", {len(run.direct.errors)} trials errored (crashed workers)" if run.direct.errors else ""
+    print(f"[eval] {views}: {cfg.eval.num_seeds} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
+    if transform is not None and run.nvs is not None:
+        run.nvs["ms_per_frame"] = transform.ms_per_frame()
+    return run
+
+
+def protocol_results(cfg: DictConfig, run: EvalRun) -> dict:
+    """The ``results.json`` object of the run: the direct protocol, and the two-stage one where
+    the in-hand view is synthesized (:func:`synih.evaluate.build_results`)."""
+    from synih.evaluate import build_results
+
+    av_only = run.av_only
+    return build_results(cfg.task.name, cfg.views.name, cfg.backbone.name, eval_trials(cfg)["seeds"], run.direct.success,
+                         av_only=av_only.success if av_only else None, nvs=run.nvs, errors=run.direct.errors,
+                         av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
+                         profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
+                         label=cfg.views.get("label", cfg.views.name), policy_cameras=list(cfg.views.policy_cameras),
+                         **pose_noise_fields(cfg))
+
+
+def report_results(cfg: DictConfig, results: dict, videos=()) -> Path:
+    """Write ``results.json`` (and its copy under ``results.dir``), the chart, the logger's
+    summary and the console table; returns the results file."""
+    from synih.evaluate import write_results
+    from synih.report import bar_chart, format_results, log_results, publish
+
     path = write_results(run_dir(), results)
     if cfg.results.get("dir"):
         print(f"[eval] results also -> {publish(results, cfg.results.dir, cfg.profile_name, cfg.results.get('arm'))}")
     chart = run_dir() / "results.png"
     bar_chart([results], chart)
-    logger = _logger(cfg, run_dir(), f"eval-{cfg.task.name}-{views}-{cfg.backbone.name}")
+    logger = _logger(cfg, run_dir(), f"eval-{cfg.task.name}-{cfg.views.name}-{cfg.backbone.name}")
     try:
-        log_results(logger, results, chart, direct.videos)
+        log_results(logger, results, chart, videos)
     finally:
         logger.finish()
     print(format_results([results]))
-    videos = f", {len(direct.videos)} videos in {run_dir() / 'videos'}" if direct.videos else ""
-    print(f"[eval] results -> {path}, chart -> {chart}{videos}")
+    shown = f", {len(videos)} videos in {run_dir() / 'videos'}" if videos else ""
+    print(f"[eval] results -> {path}, chart -> {chart}{shown}")
     return path
 
 
-EVAL_CACHE_VERSION = 1  # bump when a change to the rollout changes what a trial does: old entries stop matching
+def stage_eval(cfg: DictConfig) -> Path:
+    """Evaluate ``views`` on the protocol's seeds: run, protocol, report; returns ``results.json``."""
+    run = run_evaluations(cfg)
+    return report_results(cfg, protocol_results(cfg, run), run.direct.videos)
 
 
-def evaluate_cached(policy_dir: Path, env_cfg, kw: dict, videos: int = 0, video_dir: Path | None = None):
-    """``evaluate_policy(policy_dir, env_cfg, **kw)`` without synthesis, kept next to the cached
-    policy (``<policy entry>/evals/<hash>.json``) and reused: a trial is fixed by the policy, env
-    config, seed, repeat and step limit (not by ``workers``/``retries``, nor by whether it was
-    recorded), so e.g. the two-stage protocol's AV-only evaluation reuses the AV job's trials.
-    ``videos`` are recorded when the evaluation runs (a reused one has none). Evaluations with
-    errored trials are not kept; delete ``evals/`` to rerun."""
-    import numpy as np
-
-    from synih.artifacts import config_hash
+def stage_curve(cfg: DictConfig) -> Path:
+    """The learning curve of the view config's policy: the direct protocol's success at each of
+    its kept step checkpoints (their EMA weights), on the evaluation's seeds. Space and keep the
+    checkpoints with ``policy.train.checkpoint_every`` / ``keep_checkpoints`` (neither changes the
+    model, so neither is in its artifact key). Writes ``curve.json`` and ``curve.png`` in the run
+    directory and, with ``results.dir``, ``<dir>/curves/<profile>/<task>/<views>.json``."""
+    from synih.evaluate import success_summary
     from synih.files import write_json
-    from synih.rollout import Evaluation, evaluate_policy
+    from synih.modules.checkpoint import step_checkpoints
+    from synih.report import curve_plot, curve_table
+    from synih.training.policy_trainer import checkpoint_policy
 
-    spec = {"version": EVAL_CACHE_VERSION, "policy": Path(policy_dir).parent.name, "env": dataclasses.asdict(env_cfg),
-            "seeds": [int(s) for s in kw["seeds"]], "repeats": int(kw["repeats"]), "max_steps": int(kw["max_steps"])}
-    path = Path(policy_dir).parent / "evals" / f"{config_hash(spec)}.json"
-    if path.is_file():
-        print(f"[eval] reusing {path}")
-        return Evaluation(np.ma.masked_array(json.loads(path.read_text())["success"], dtype=np.int64), [], [])
-    out = evaluate_policy(policy_dir, env_cfg, videos=videos, video_dir=video_dir, **kw)
-    if not out.errors:
-        write_json(path, {**spec, "success": out.success.filled(-1).tolist()})
-    return out
+    policy_dir = stage_policy(cfg)
+    entry = policy_dir.parent
+    transform = in_hand_transform(cfg)
+    points = []
+    for path in step_checkpoints(entry / "checkpoints"):
+        step = int(path.name.split("_")[1])
+        ev = evaluate(cfg, f"{entry.name}/{path.name}", checkpoint_policy(path), transform,
+                      f"curve {cfg.task.name} {cfg.views.name} step {step}")
+        points.append({"step": step, **success_summary(ev.success)})
+        print(f"[curve] step {step}: {points[-1]['success_rate_mean']:.2f} +- {points[-1]['success_rate_std']:.2f}")
+    if not points:
+        raise ValueError(f"{entry / 'checkpoints'}: no step checkpoints to evaluate")
+    trials = eval_trials(cfg)
+    curve = {"kind": "learning_curve", "task": cfg.task.name, "views": cfg.views.name, "backbone": cfg.backbone.name,
+             "label": cfg.views.get("label", cfg.views.name), "profile": cfg.profile_name, "policy": entry.name,
+             "num_steps": int(cfg.policy.train.num_steps), "seeds": trials["seeds"], "repeats": trials["repeats"],
+             "max_steps": trials["max_steps"], "points": points}
+    path = run_dir() / "curve.json"
+    write_json(path, curve)
+    if cfg.results.get("dir"):
+        copy = Path(cfg.results.dir) / "curves" / cfg.profile_name / cfg.task.name / f"{cfg.views.name}.json"
+        write_json(copy, curve)
+        print(f"[curve] also -> {copy}")
+    curve_plot([curve], run_dir() / "curve.png")
+    print(curve_table([curve]))
+    print(f"[curve] -> {path}, {run_dir() / 'curve.png'}")
+    return path
 
 
 def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
@@ -601,6 +674,8 @@ def check_config(cfg: DictConfig) -> None:
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
     if cfg.policy.train.get("synth_ih_prob") is not None:
         _setting(cfg, "policy.train.synth_ih_prob", float, 0.0, 1.0)
+    if cfg.stage == "curve" and cfg.task.get("env_name") is None:
+        raise ValueError(f"stage=curve: task={cfg.task.name} has no simulator to evaluate checkpoints on")
     if cfg.views.get("in_hand_source") not in IN_HAND_SOURCES:
         raise ValueError(f"config views.in_hand_source={cfg.views.get('in_hand_source')!r}: expected one of {IN_HAND_SOURCES}")
     policy_configs(cfg)
@@ -689,6 +764,8 @@ def run(cfg: DictConfig) -> None:
         stage_distill(cfg)
     elif stage == "policy":
         stage_policy(cfg)
+    elif stage == "curve":
+        stage_curve(cfg)
     elif cfg.task.get("env_name") is None:  # a real-robot task: train what it needs, deploy instead of eval
         if cfg.views.in_hand_source == "nvs":
             stage_nvs(cfg)

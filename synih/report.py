@@ -2,12 +2,14 @@
 
     python -m synih.report multirun/2026-12-13/12-00-00     # -> results.md, results.csv, results.png
     python -m synih.report results/cpu                      # the committed <task>/<views>.json files
+    python -m synih.report results/curves                   # learning curves (stage=curve) -> curves.md, curves.png
 
 Rows are tasks, columns the view configs (AV, AV+GT-IH, AV+Syn-IH; for AV+Syn-IH also the
 paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats; trials that
 errored (a crashed eval worker) are left out of the rate and counted in the cell as ``(N err)``.
 The ablation sweeps' tables, CSVs and charts (``python -m synih.ablate``) are written here too,
-from the rows the sweep collects: every table and chart of synih comes from this module.
+from the rows the sweep collects, and the learning curves of ``stage=curve``: every table and
+chart of synih comes from this module.
 """
 
 from __future__ import annotations
@@ -204,6 +206,56 @@ def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, s
     save_figure(fig, path)
 
 
+def load_curves(root: str | Path) -> list[dict]:
+    """Every learning curve below ``root`` (``curve.json`` of ``stage=curve`` runs, or the
+    committed ``curves/<profile>/<task>/<views>.json``): objects with ``kind: learning_curve``."""
+    out = []
+    for p in sorted(Path(root).rglob("*.json")):
+        try:
+            c = json.loads(p.read_text())
+        except json.JSONDecodeError:
+            continue
+        if isinstance(c, dict) and c.get("kind") == "learning_curve":
+            out.append(c)
+    return out
+
+
+def curve_table(curves: list[dict]) -> str:
+    """Markdown: one row per (task, view config), one column per checkpoint step, cells mean ± std."""
+    steps = sorted({p["step"] for c in curves for p in c["points"]})
+    lines = ["| task | views | " + " | ".join(f"step {s}" for s in steps) + " |", "|---|---|" + "---|" * len(steps)]
+    for c in sorted(curves, key=lambda c: (c["task"], c["views"])):
+        at = {p["step"]: p for p in c["points"]}
+        cells = [f"{at[s]['success_rate_mean']:.2f} ± {at[s]['success_rate_std']:.2f}" if s in at else "" for s in steps]
+        lines.append(f"| {c['task']} | {c.get('label') or c['views']} | " + " | ".join(cells) + " |")
+    n = {(len(c["seeds"]), c["repeats"]) for c in curves}
+    lines += ["", "success rate at each step checkpoint (EMA weights), mean ± std over repeats; "
+              + ", ".join(f"{s} seeds x {r} repeats" for s, r in sorted(n))]
+    return "\n".join(lines)
+
+
+def curve_plot(curves: list[dict], path: Path) -> None:
+    """Success against policy training steps, one line per (task, view config), ±1 std band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for c in sorted(curves, key=lambda c: (c["task"], c["views"])):
+        pts = sorted(c["points"], key=lambda p: p["step"])
+        x = np.array([p["step"] for p in pts])
+        m, s = np.array([p["success_rate_mean"] for p in pts]), np.array([p["success_rate_std"] for p in pts])
+        ax.plot(x, m, marker="o", label=f"{c['task']} {c.get('label') or c['views']}")
+        ax.fill_between(x, m - s, m + s, alpha=0.2)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("policy training steps")
+    ax.set_ylabel("success rate")
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
 def save_figure(fig, path: Path) -> None:
     """Save a matplotlib figure as PNG atomically (tmp file + rename) and close it."""
     import matplotlib.pyplot as plt
@@ -335,10 +387,22 @@ def main(argv=None) -> None:
     ap.add_argument("root", help="a run or multirun directory holding results.json files")
     ap.add_argument("--out", default=None, help="output directory (default: root)")
     args = ap.parse_args(argv)
-    results = load_results(args.root)
+    out = Path(args.out or args.root)
+    curves = load_curves(args.root)
+    if curves:
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(out / "curves.md", curve_table(curves) + "\n")
+        curve_plot(curves, out / "curves.png")
+        print(curve_table(curves))
+        print(f"wrote {out / 'curves.md'}, {out / 'curves.png'}")
+    try:
+        results = load_results(args.root)
+    except FileNotFoundError:
+        if curves:  # a folder of learning curves only
+            return
+        raise
     for problem in check_consistency(results):
         print(f"warning: {problem}")
-    out = Path(args.out or args.root)
     out.mkdir(parents=True, exist_ok=True)
     table = format_results(results)
     write_text(out / "results.md", table + "\n")

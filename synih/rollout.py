@@ -54,6 +54,10 @@ from synih.video import FrameRecorder, write_mp4
 
 log = logging.getLogger("synih")
 
+# What a trial does (reset, seeding, stepping, success): bump when a change here changes it, so
+# cached evaluations (synih.eval_cache) stop matching.
+TRIAL_VERSION = 1
+
 EnvFn = Callable[[EnvConfig], EnvBase]
 
 

@@ -56,8 +56,10 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     av = json.loads((tmp_path / "run3" / "results.json").read_text())
     assert av["views"] == "av" and av["seeds"] == res["seeds"]
     assert av["success"] == two["av_only"]["success"]
-    evals = list((tmp_path / "data").glob("artifacts/policy/*/evals/*.json"))
+    evals = list((tmp_path / "data").glob("artifacts/eval/*/trials.json"))
     assert len(evals) == 1 and json.loads(evals[0].read_text())["success"] == av["success"]
+    spec = json.loads((evals[0].parent / "spec.json").read_text())
+    assert spec["seeds"] == av["seeds"] and (tmp_path / "data" / "artifacts" / "policy" / spec["policy"]).is_dir()
 
 
 @pytest.mark.slow
@@ -139,3 +141,30 @@ def test_policy_trained_on_synthesized_in_hand_views_is_an_artifact_of_its_own(t
     assert "[policy] trained" not in again and "[nvs] trained" not in again  # 0 is the default: the paper's policy
     res = json.loads((tmp_path / "run1" / "results.json").read_text())
     assert res["views"] == "av_synih" and res["errors"] == []
+
+
+@pytest.mark.slow
+def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_trained_policy(tmp_path):
+    """`stage=curve` keeps the checkpoints it is told to, without changing the policy's cache key,
+    and evaluates each one's EMA weights on the evaluation's seeds; the last point is the policy
+    that `stage=eval` evaluates (same trials), and the report tables and plots the curve."""
+    data, results = f"data.root={tmp_path / 'data'}", f"results.dir={tmp_path / 'results'}"
+    out = _train(data, results, "views=av_gtih", "stage=curve", "policy.train.keep_checkpoints=5",
+                 f"hydra.run.dir={tmp_path / 'curve'}")
+    curve = json.loads((tmp_path / "curve" / "curve.json").read_text())
+    assert curve["kind"] == "learning_curve" and (curve["task"], curve["views"]) == ("lift", "av_gtih")
+    assert [p["step"] for p in curve["points"]] == [10, 20]  # smoke: checkpoint_every 10, 20 steps
+    assert curve["seeds"] == [0, 1] and all(len(p["success"]) == 2 and len(p["success"][0]) == 2 for p in curve["points"])
+    assert "[curve] step 10:" in out and (tmp_path / "curve" / "curve.png").stat().st_size > 0
+    assert json.loads((tmp_path / "results" / "curves" / "smoke" / "lift" / "av_gtih.json").read_text()) == curve
+
+    evaluated = _train(data, "views=av_gtih", "stage=eval", f"hydra.run.dir={tmp_path / 'eval'}")
+    assert "[policy] reusing" in evaluated and "trained" not in evaluated  # keep_checkpoints is not in the key
+    res = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert res["success"] == curve["points"][-1]["success"]
+
+    report = subprocess.run([sys.executable, "-m", "synih.report", str(tmp_path / "results" / "curves")], cwd=ROOT,
+                            capture_output=True, text=True, timeout=300)
+    assert report.returncode == 0, report.stderr[-2000:]
+    table = (tmp_path / "results" / "curves" / "curves.md").read_text()
+    assert "| lift | " in table and "step 10" in table and "step 20" in table

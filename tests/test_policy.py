@@ -29,7 +29,7 @@ from synih.modules.policy import FlowMatching, PolicyConfig, VisuomotorPolicy, l
 from synih.modules.policy_module import ACTION_CHUNK, PolicyActor, chunk_executor, obs_history_transforms
 from synih.modules.resnet import ResNet18
 from synih.modules.unet1d import ConditionalUnet1D, SinusoidalEmbedding
-from synih.training.policy_trainer import PolicyTrainer, TrainerConfig
+from synih.training.policy_trainer import PolicyTrainer, TrainerConfig, checkpoint_policy
 
 
 @pytest.fixture(autouse=True)
@@ -370,6 +370,26 @@ def test_resume_skips_a_damaged_newest_checkpoint(tmp_path, caplog):
         resumed = PolicyTrainer(fresh, tcfg, run)
     assert resumed.step == 3  # one checkpoint interval lost, not the run
     assert "skipping damaged checkpoint" in caplog.text and "step_00000006" in caplog.text
+
+
+def test_checkpoint_policy_is_the_ema_policy_of_that_step(tmp_path):
+    cfg, batches, policy, tcfg, run = _trainer_setup(tmp_path, "run")
+    tcfg.keep_checkpoints = 5
+    trainer = PolicyTrainer(policy, tcfg, run)
+    with pytest.raises(_Killed):  # stop after step 3 (and its checkpoint)
+        trainer.fit(_killed_after(batches, 3))
+    at_3 = trainer.eval_policy()
+    trainer.fit(iter(batches[3:]))
+    steps = [p.name for p in trainer.checkpoints()]
+    assert steps == ["step_00000003", "step_00000006"]
+    first, last = (checkpoint_policy(p) for p in trainer.checkpoints())
+    assert not first.training and not last.training
+    for name, a in at_3.state_dict().items():  # weights and normalizers of step 3, EMA applied
+        assert torch.equal(a, first.state_dict()[name]), name
+    published = load_policy(run / "policy")  # what the last step published
+    for name, a in published.state_dict().items():
+        assert torch.equal(a, last.state_dict()[name]), name
+    assert not all(torch.equal(a, b) for a, b in zip(first.parameters(), last.parameters()))
 
 
 def test_trainer_refuses_unfitted_policy(tmp_path):

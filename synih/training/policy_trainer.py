@@ -27,9 +27,10 @@ from typing import Iterable, Sequence
 
 import torch
 import torch.distributed as dist
+from diffusers.training_utils import EMAModel
 from tensordict import TensorDictBase
 
-from synih.modules.checkpoint import save_checkpoint, step_dir
+from synih.modules.checkpoint import load_checkpoint, load_extra_state, save_checkpoint, step_dir
 from synih.modules.policy import PolicyConfig, VisuomotorPolicy
 from synih.training.trainer import Logger, Trainer
 
@@ -62,6 +63,20 @@ class TrainerConfig:
                 raise ValueError(f"TrainerConfig.{name}={getattr(self, name)}: expected >= 1")
         if self.warmup_steps < 0 or self.val_every < 0:
             raise ValueError("TrainerConfig warmup_steps/val_every: expected >= 0")
+
+
+def checkpoint_policy(path: str | Path) -> VisuomotorPolicy:
+    """The EMA policy (eval mode) of one step checkpoint ``run_dir/checkpoints/step_XXXXXXXX``:
+    what ``policy/`` held when that step was written, e.g. to evaluate a learning curve."""
+    state, config = load_checkpoint(path)
+    extra = load_extra_state(path) or {}
+    policy = VisuomotorPolicy(PolicyConfig.from_dict(config["policy"]))
+    policy.load_state_dict(state, strict=True)
+    if extra.get("ema") is not None:
+        ema = EMAModel(list(policy.parameters()))
+        ema.load_state_dict(extra["ema"])
+        ema.copy_to(policy.parameters())
+    return policy.eval()
 
 
 class PolicyTrainer(Trainer):

@@ -1,15 +1,24 @@
 """Deployment: run a trained policy on a robot with a synthesized in-hand view, and log every step.
 
-Per control step :class:`DeployLoop` observes the robot (:class:`synih.robot.Robot`), resizes the
-agent view to the policy's input size (the import's bilinear resize), builds the tensordict the
-policy reads (the env's synih.keys), computes T_AV->IH(t) = inv(T_W->AV) @ T_W->gripper(t) @
-T_gripper->IH from the gripper pose and the :class:`CameraRig`, and, like the evaluation rollout's
-``MultiAction``, queries NVS -> policy once every ``n_action_steps`` steps and sends one action of
-the chunk per step. NVS runs only on the frames the next query reads (the last ``obs_horizon``
-before it). A :class:`RateLimiter` holds the loop to ``rate_hz``; late steps are counted as
-overruns. Every step goes to a log folder (:class:`synih.deploy_log.DeployLog`: chunks committed
-by rename, so even a killed run leaves a readable log); every exit path (end, ``done``, exception, Ctrl-C) closes the robot and
-the log. Ctrl-C ends the run normally; an exception is re-raised after the cleanup.
+:class:`DeployLoop` runs the closed-loop evaluation's env stack on the robot: the
+:class:`synih.envs.robot_env.RobotEnv` around the :class:`synih.robot.Robot` (the agent view
+resized to the policy's input size, T_AV->IH(t) = inv(T_W->AV) @ T_W->gripper(t) @ T_gripper->IH
+from the gripper pose and the :class:`CameraRig`) inside ``synih.rollout.make_eval_env``: CatFrames
+history ("same" padding at the start), TorchRL's ``MultiAction`` executing each chunk, and
+``SynthesizeInHand`` around the NVS module, run once per policy query on the ``obs_horizon``
+frames it reads. :meth:`DeployLoop.step` is one :class:`PolicyActor` query and its chunk of
+``n_action_steps`` control steps, each an ``act``, a wait for the rate, then an ``observe``.
+
+A :class:`RateLimiter` holds every control step to ``rate_hz``; late steps are counted as
+overruns. Every control step is one row of a log folder (:class:`synih.deploy_log.DeployLog`:
+chunks committed by rename, so even a killed run leaves a readable log). ``synth/valid`` marks
+the rows whose synthesized in-hand image a policy query read (the others hold zeros): a row the
+next query reads waits for it (logged then, or unread at the end of the run); ``timing/nvs_ms``
+(the window's synthesis) and ``timing/policy_ms`` are on the query's row. The log replays the
+policy: the same seed on the logged history gives the executed actions. The window after the
+last chunk is synthesized too (the evaluation's env does it after every chunk) but read by no
+query. Every exit path (end, ``done``, exception, Ctrl-C) closes the robot and the log.
+Ctrl-C ends the run normally; an exception is re-raised after the cleanup.
 
 CLI::
 
@@ -25,22 +34,24 @@ import logging
 import math
 import sys
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDictBase
 
 from synih import keys
 from synih.deploy_log import TIMINGS, DeployLog, summarize_log, write_frames
+from synih.envs.robot_env import RobotEnv
 from synih.images import resize_image
 from synih.modules.nvs import NVSModule
 from synih.modules.policy import VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor
-from synih.robot import CameraRig, Observation, Robot
+from synih.robot import CameraRig, Robot
+from synih.rollout import make_eval_env
+from synih.transforms import SynthesizeInHand
 
 logger = logging.getLogger("synih.deploy")
 
@@ -90,7 +101,8 @@ class RateLimiter:
 # ------------------------------------------------------------------------------ loop
 @dataclass
 class DeploySummary:
-    """What a run did. ``stop_reason``: "steps", "done", "interrupted" or "error: <exception>"."""
+    """What a run did. ``stop_reason``: "steps", "done", "interrupted" or "error: <exception>".
+    ``synthesized``: frames whose synthesized in-hand image a policy query read."""
 
     steps: int
     queries: int
@@ -109,6 +121,7 @@ class DeployLoop:
     keys.IH_IMAGE, required iff the policy reads the in-hand view. rig: the calibration.
     rate_hz None: no rate limit (a simulator). ``seed`` seeds the policy's sampling noise.
     Use :meth:`run`, or :meth:`step` inside ``with loop:`` (the same cleanup on exit).
+    ``env`` is the evaluation's env over ``base`` (the :class:`RobotEnv`); ``t``: control steps done.
     """
 
     def __init__(self, robot: Robot, policy: VisuomotorPolicy, rig: CameraRig, log_path, nvs: NVSModule | None = None, *,
@@ -135,107 +148,131 @@ class DeployLoop:
         self.robot, self.policy, self.rig, self.nvs = robot, policy.eval(), rig, nvs
         self.actor = PolicyActor(self.policy, seed=seed)
         self.rate = rate_limiter if rate_limiter is not None else (RateLimiter(rate_hz) if rate_hz else None)
-        self.history: deque = deque(maxlen=cfg.obs_horizon)
-        self.queue: deque = deque()
+        self.synthesis = SynthesizeInHand(nvs) if nvs is not None else None
+        self.base = RobotEnv(robot, rig, cfg.image_size, cfg.action_dim, after_act=self._executed)
+        self.env = make_eval_env(self.policy, self.base, (lambda: self.synthesis) if self.synthesis is not None else None)
         self.t = self.queries = self.synthesized = 0
         self._sums = dict.fromkeys(TIMINGS, 0.0)
         self._t_start = time.perf_counter()
+        self._td: TensorDictBase | None = None  # the env's observation (the window) for the next query
+        self._window: dict[int, np.ndarray] = {}  # its synthesized in-hand images, HWC, by step
+        self._pending: list[dict] = []  # executed rows the next query reads: logged at it, or at close
+        self._chunk = (0, 0)  # (step of the current query, actions of its chunk)
+        self._nvs_ms = self._policy_ms = 0.0  # the current query's, logged on its row
         self.closed, self.stop_reason, self.final = False, None, {}
         meta = {**(meta or {}), "policy": cfg.to_dict(), "nvs": None if nvs is None else nvs.model.config.to_dict(),
                 "rig": rig.to_dict(), "rate_hz": rate_hz if rate_limiter is None else 1.0 / rate_limiter.period, "seed": seed,
                 "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         self.log = DeployLog(log_path, meta, chunk_steps=log_chunk)
 
-    # -------------------------------------------------------------------------- one step
-    def observation_td(self, obs: Observation) -> TensorDict:
-        """The env-shaped tensordict (batch []) of one observation: AV image at the policy's size
-        (uint8 [3, H, W]), proprio, keys.T_AV_IH (float32 [4, 4]) and the AV fovy [1]."""
-        av = resize_image(obs.av_image, self.policy.config.image_size)
-        return TensorDict({
-            keys.AV_IMAGE: torch.from_numpy(np.ascontiguousarray(av)).permute(2, 0, 1).contiguous(),
-            keys.EEF_POS: torch.as_tensor(obs.eef_pos, dtype=torch.float32),
-            keys.EEF_QUAT: torch.as_tensor(obs.eef_quat, dtype=torch.float32),
-            keys.GRIPPER_QPOS: torch.as_tensor(obs.gripper_qpos, dtype=torch.float32),
-            keys.T_AV_IH: torch.as_tensor(self.rig.T_av_ih(obs.T_w_gripper), dtype=torch.float32),
-            FOVY_AV: torch.tensor([self.rig.av_fovy], dtype=torch.float32),
-        }, batch_size=[])
+    # -------------------------------------------------------------------------- one query
+    def _synthesis_s(self) -> float:
+        return self.synthesis.seconds if self.synthesis is not None else 0.0
 
-    def _query(self) -> np.ndarray:
-        frames, h = list(self.history), self.policy.config.obs_horizon
-        frames = [frames[0]] * (h - len(frames)) + frames  # "same" padding at the start, like CatFrames
-        obs = TensorDict({k: torch.stack([f.get(k) for f in frames]) for k in self.actor.in_keys}, batch_size=[])
-        chunk = self.actor(obs).get(keys.ACTION_CHUNK)
-        return chunk.detach().cpu().numpy().astype(np.float32)
+    def _observed(self, td: TensorDictBase, s0: float) -> bool:
+        """Take the env's observation after a reset or a chunk (started with synthesis time ``s0``):
+        the window the next query reads and its synthesized images. False if the robot is done."""
+        self._td, self._nvs_ms = td, 1e3 * (self._synthesis_s() - s0)
+        self._window = {}
+        if self.reads_ih:  # [obs_horizon, 3, H, W], the window's first step t - obs_horizon + 1 (< 0: padding)
+            first = self.t - self.policy.config.obs_horizon + 1
+            for i, image in enumerate(td.get(keys.IH_IMAGE)):
+                if first + i >= 0:
+                    self._window[first + i] = image.permute(1, 2, 0).numpy()
+        if self.base.observation.done:
+            self.stop_reason, self.final = "done", dict(self.base.observation.info)
+            return False
+        return True
 
-    def step(self) -> bool:
-        """One control step: observe, (synthesize, query), act, wait for the rate, log.
-        Returns False (and sends nothing) when the robot reports ``done``."""
+    def _log(self, row: dict, read: bool) -> None:
+        if read:
+            row["synth/robot0_eye_in_hand_image"], row["synth/valid"] = self._window[int(row["step"])], True
+        self.synthesized += int(row["synth/valid"])
+        self.log.append(row)
+
+    def step(self, max_actions: int | None = None) -> bool:
+        """One policy query and its chunk: ``n_action_steps`` control steps (at most ``max_actions``),
+        each act, wait for the rate, observe, one log row. The first call resets the env (the first
+        observation). Returns False (and sends nothing more) once the robot reports ``done``."""
         if self.closed:
             raise RuntimeError("DeployLoop.step: the loop is closed")
-        if self.rate is not None and self.t == 0:
-            self.rate.start()
-        t0 = time.perf_counter()
-        obs = self.robot.observe()
-        if not isinstance(obs, Observation):
-            raise TypeError(f"DeployLoop: robot.observe() returned {type(obs).__name__}, expected synih.robot.Observation")
-        if obs.done:
-            self.stop_reason, self.final = "done", dict(obs.info)
+        if max_actions is not None and (not isinstance(max_actions, int) or max_actions < 1):
+            raise ValueError(f"DeployLoop.step: max_actions={max_actions!r}, expected a positive int or None")
+        if self.stop_reason == "done":
             return False
-        td = self.observation_td(obs)
-        t1 = time.perf_counter()
-        in_history = len(self.queue) < self.policy.config.obs_horizon  # the next query reads this frame
-        synthesized = in_history and self.reads_ih
-        if synthesized:
-            self.nvs(td)
-        t2 = time.perf_counter()
-        if in_history:
-            self.history.append(td)
-        queried = not self.queue
-        if queried:
-            self.queue.extend(self._query())
-        t3 = time.perf_counter()
-        action = self.queue.popleft()
-        self.robot.act(action[None])
-        t4 = time.perf_counter()
+        with torch.no_grad():
+            if self._td is None:
+                if self.rate is not None:
+                    self.rate.start()
+                s0 = self._synthesis_s()
+                if not self._observed(self.env.reset(), s0):
+                    return False
+            t0 = time.perf_counter()
+            td = self.actor(self._td)
+            self._policy_ms = 1e3 * (time.perf_counter() - t0)
+            self.queries += 1
+            for row in self._pending:  # the executed frames of this query's window
+                self._log(row, read=True)
+            self._pending = []
+            n = self.policy.config.n_action_steps
+            k = n if max_actions is None else min(max_actions, n)
+            td.set(keys.ACTION_CHUNK, td.get(keys.ACTION_CHUNK)[:k])
+            self._chunk = (self.t, k)
+            s0 = self._synthesis_s()
+            td = self.env.step(td)  # MultiAction: k base steps, each through _executed
+            return self._observed(self.env.step_mdp(td), s0)
+
+    def _executed(self, action: np.ndarray) -> None:
+        """RobotEnv's after_act: the action of step ``t`` was sent; wait for the rate and make its row."""
+        acted = time.perf_counter()
         slack = self.rate.wait() if self.rate is not None else float("inf")
         if slack < 0 and self.rate.overruns == 1:
             logger.warning("control step %d overran its %.1f ms period by %.1f ms (further overruns are counted in the log)",
-                        self.t, 1e3 * self.rate.period, -1e3 * slack)
-        ms = dict(zip(TIMINGS, (1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3), 1e3 * (t4 - t0))))
+                           self.t, 1e3 * self.rate.period, -1e3 * slack)
+        env, (q, k), t = self.base, self._chunk, self.t
+        obs, queried = env.observation, t == q
+        ms = dict(zip(TIMINGS, (env.timings["observe_ms"], self._nvs_ms if queried else 0.0,
+                                self._policy_ms if queried else 0.0, env.timings["act_ms"],
+                                1e3 * (acted - env.observed_at))))
         hw = tuple(self.policy.config.image_size)
-        ih = td.get(keys.IH_IMAGE).permute(1, 2, 0).numpy() if synthesized else np.zeros((*hw, 3), np.uint8)
         row = {
-            "step": self.t, "time": t0 - self._t_start, "obs/timestamp": obs.timestamp,
-            "obs/agentview_image": td.get(keys.AV_IMAGE).permute(1, 2, 0).numpy(),
-            "synth/robot0_eye_in_hand_image": ih, "synth/valid": synthesized,
+            "step": t, "time": env.observed_at - self._t_start, "obs/timestamp": obs.timestamp,
+            "obs/agentview_image": env.observation_td.get(keys.AV_IMAGE).permute(1, 2, 0).numpy(),
+            "synth/robot0_eye_in_hand_image": np.zeros((*hw, 3), np.uint8), "synth/valid": False,
             "obs/robot0_eef_pos": obs.eef_pos, "obs/robot0_eef_quat": obs.eef_quat, "obs/robot0_gripper_qpos": obs.gripper_qpos,
             "pose/T_w_gripper": obs.T_w_gripper, "pose/T_av_ih": self.rig.T_av_ih(obs.T_w_gripper),
             "action": action, "queried": queried,
-            **{f"timing/{k}": v for k, v in ms.items()},
+            **{f"timing/{name}": v for name, v in ms.items()},
             "timing/slack_ms": 1e3 * slack if math.isfinite(slack) else 0.0, "timing/overrun": slack < 0,
-            **{f"info/{k}": float(v) for k, v in obs.info.items()},
+            **{f"info/{name}": float(v) for name, v in obs.info.items()},
         }
         if obs.ih_image is not None:
             row["obs/robot0_eye_in_hand_image"] = resize_image(obs.ih_image, hw)
-        self.log.append(row)
-        for k in TIMINGS:
-            self._sums[k] += ms[k]
+        for name in TIMINGS:
+            self._sums[name] += ms[name]
         self.t += 1
-        self.queries += int(queried)
-        self.synthesized += int(synthesized)
-        return True
+        if self.reads_ih and not queried and t >= q + k - self.policy.config.obs_horizon + 1:
+            self._pending.append(row)  # the next query reads this frame: its image comes then
+        else:
+            self._log(row, read=self.reads_ih and queried)
 
     # -------------------------------------------------------------------------- lifecycle
     def close(self, stop_reason: str | None = None) -> None:
-        """Close the robot, then the log (even if closing the robot raises); idempotent."""
+        """Close the env and the robot, then the log (even if closing the robot raises); idempotent.
+        Rows still waiting for a query are logged unread."""
         if self.closed:
             return
         self.closed = True
         self.stop_reason = stop_reason or self.stop_reason or "closed"
         try:
-            self.robot.close()
+            self.env.close(raise_if_closed=False)
         finally:
-            self.log.close(self.stop_reason, self.final)
+            try:
+                for row in self._pending:
+                    self._log(row, read=False)
+                self._pending = []
+            finally:
+                self.log.close(self.stop_reason, self.final)
 
     def __enter__(self) -> "DeployLoop":
         return self
@@ -251,11 +288,11 @@ class DeployLoop:
         return exc_type is KeyboardInterrupt  # Ctrl-C is a normal way to stop; other errors propagate
 
     def run(self, max_steps: int) -> DeploySummary:
-        """Step until ``max_steps``, ``done``, Ctrl-C or an exception (re-raised); always closes."""
+        """Step until ``max_steps`` control steps, ``done``, Ctrl-C or an exception (re-raised); always closes."""
         if not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"DeployLoop.run: max_steps={max_steps!r}, expected a positive int")
         with self:
-            while self.t < max_steps and self.step():
+            while self.t < max_steps and self.step(max_steps - self.t):
                 pass
             if self.stop_reason is None:
                 self.stop_reason = "steps"

@@ -66,12 +66,14 @@ def sim_robot(**kw) -> SimRobot:
 
 
 class FailingRobot:
-    """A real SimRobot whose ``act`` raises ``exc`` at call ``fail_at`` (fault injection)."""
+    """A real SimRobot that keeps the sim's state at each observe (the ground truth of each step)
+    and whose ``act`` raises ``exc`` at call ``fail_at`` (fault injection; None: never)."""
 
-    def __init__(self, robot: SimRobot, fail_at: int, exc: BaseException):
-        self.robot, self.fail_at, self.exc, self.acts, self.closes = robot, fail_at, exc, 0, 0
+    def __init__(self, robot: SimRobot, fail_at: int | None = None, exc: BaseException | None = None):
+        self.robot, self.fail_at, self.exc, self.acts, self.closes, self.states = robot, fail_at, exc, 0, 0, []
 
     def observe(self):
+        self.states.append(self.robot.state)
         return self.robot.observe()
 
     def act(self, actions):
@@ -87,26 +89,35 @@ class FailingRobot:
 
 def test_loop_runs_av_synih_on_sim_robot_and_its_log_replays(tmp_path, models):
     policy, nvs_model = models
-    robot = sim_robot(render_in_hand=True)
+    sim = sim_robot(render_in_hand=True)
+    robot = FailingRobot(sim)
     log_path = tmp_path / "run"
-    loop = DeployLoop(robot, policy, robot.rig, log_path, NVSModule(nvs_model, num_steps=1, seed=0), rate_hz=None,
+    loop = DeployLoop(robot, policy, sim.rig, log_path, NVSModule(nvs_model, num_steps=1, seed=0), rate_hz=None,
                       meta={"task": "lift"})
-    steps, env_T, env_av, states = 10, [], [], []
+    steps, after_each_step = 10, []
     with loop:
-        for _ in range(steps):
-            env_T.append(robot.state.get(keys.T_AV_IH).double().numpy())
-            env_av.append(robot.state.get(keys.AV_IMAGE).permute(1, 2, 0).numpy())
-            states.append(robot.state.exclude("done", "terminated", "truncated", "reward"))
-            assert loop.step()
-        model_xml = robot.env.model_xml()
-    assert robot.closed and loop.stop_reason == "closed"
+        while loop.t < steps:  # one policy query and its chunk per step(), the last one cut to the budget
+            assert loop.step(steps - loop.t)
+            after_each_step.append(loop.t)
+        model_xml = sim.env.model_xml()
+    assert sim.closed and robot.closes == 1 and loop.stop_reason == "closed"
+    assert after_each_step == [4, 8, 10] and robot.acts == steps
+    assert len(robot.states) == steps + 1  # the first observation, then one after each action
+    env_T = [s.get(keys.T_AV_IH).double().numpy() for s in robot.states]
+    env_av = [s.get(keys.AV_IMAGE).permute(1, 2, 0).numpy() for s in robot.states]
+    states = [s.exclude("done", "terminated", "truncated", "reward") for s in robot.states[:steps]]
 
     rows = list(replay(log_path))
     assert len(rows) == steps and [int(r["step"]) for r in rows] == list(range(steps))
     queried = [t for t, r in enumerate(rows) if r["queried"]]
     assert queried == [0, 4, 8]  # one policy query per n_action_steps
-    # NVS only on frames the next query reads: the obs_horizon frames before (and at) each query.
+    # The synthesized images a query read: the obs_horizon frames before (and at) each query.
     assert [t for t, r in enumerate(rows) if r["synth/valid"]] == [0, 3, 4, 7, 8]
+    # The evaluation's env synthesizes each window once, after the chunk before its query (the
+    # first at the reset): the query row carries that time. The window after the last chunk,
+    # (9, 10), is synthesized too but read by no query: row 9 stays unread.
+    assert [t for t, r in enumerate(rows) if r["timing/nvs_ms"] > 0] == [0, 4, 8]
+    assert loop.synthesis.frames == 7
     for t, r in enumerate(rows):
         assert r["obs/agentview_image"].shape == (SIZE, SIZE, 3) and r["obs/agentview_image"].dtype == np.uint8
         assert np.array_equal(r["obs/agentview_image"], env_av[t])
@@ -146,14 +157,14 @@ def test_loop_runs_av_synih_on_sim_robot_and_its_log_replays(tmp_path, models):
                  obs=schema.tensordict_to_obs(frames), model_file=model_xml)
     with DemoWriter(tmp_path / "demos.hdf5", schema.env_args("Lift")) as writer:
         writer.add(ep)
-    (tmp_path / "calib.yaml").write_text(yaml.safe_dump({"T_gripper_ih": robot.rig.T_gripper_ih.tolist(),
+    (tmp_path / "calib.yaml").write_text(yaml.safe_dump({"T_gripper_ih": sim.rig.T_gripper_ih.tolist(),
                                                          "T_av_ih_t0": env_T[0].tolist()}))
     rig = rig_from_demos(tmp_path / "calib.yaml", tmp_path / "demos.hdf5")
-    np.testing.assert_allclose(rig.T_w_av, robot.rig.T_w_av, atol=1e-5)
-    np.testing.assert_allclose(rig.T_gripper_ih, robot.rig.T_gripper_ih, atol=1e-12)
-    assert rig.av_fovy == pytest.approx(robot.rig.av_fovy, abs=1e-5)
-    again = CameraRig.from_first_frame(robot.rig.T_gripper_ih, env_T[0], rows[0]["pose/T_w_gripper"], rig.av_fovy)
-    np.testing.assert_allclose(again.T_w_av, robot.rig.T_w_av, atol=1e-5)  # the paper's t0 chain
+    np.testing.assert_allclose(rig.T_w_av, sim.rig.T_w_av, atol=1e-5)
+    np.testing.assert_allclose(rig.T_gripper_ih, sim.rig.T_gripper_ih, atol=1e-12)
+    assert rig.av_fovy == pytest.approx(sim.rig.av_fovy, abs=1e-5)
+    again = CameraRig.from_first_frame(sim.rig.T_gripper_ih, env_T[0], rows[0]["pose/T_w_gripper"], rig.av_fovy)
+    np.testing.assert_allclose(again.T_w_av, sim.rig.T_w_av, atol=1e-5)  # the paper's t0 chain
 
     out = tmp_path / "frames.png"
     assert main(["replay", str(log_path), "--frames", str(out), "--every", "2"]) == 0
@@ -166,10 +177,23 @@ def test_robot_exception_mid_run_closes_robot_and_leaves_a_readable_log(tmp_path
     loop = DeployLoop(robot, policy, robot.robot.rig, tmp_path / "crash", NVSModule(nvs_model, num_steps=1), rate_hz=None)
     with pytest.raises(RuntimeError, match="over torque"):
         loop.run(20)
-    assert robot.closes == 1 and robot.robot.closed
+    assert robot.closes == 1 and robot.robot.closed and robot.acts == 3
     info = read_meta(tmp_path / "crash")
     assert info["steps"] == 3 and info["stop_reason"] == "error: RuntimeError: arm fault: joint 3 over torque"
     assert len(list(replay(tmp_path / "crash"))) == 3
+
+
+def test_loop_stops_inside_a_chunk_when_the_robot_reports_done(tmp_path, models):
+    policy, nvs_model = models
+    robot = FailingRobot(SimRobot(EnvConfig(env_name="Lift", image_size=SIZE, horizon=7, seed=0), seed=5))
+    summary = DeployLoop(robot, policy, robot.robot.rig, tmp_path / "done", NVSModule(nvs_model, num_steps=1),
+                         rate_hz=None).run(20)
+    # done after the 7th action (the horizon), 3 actions into the second chunk: nothing more is sent
+    assert (summary.steps, summary.queries, summary.stop_reason, robot.acts) == (7, 2, "done", 7)
+    assert robot.closes == 1 and summary.synthesized == 3
+    info = read_meta(tmp_path / "done")
+    assert info["stop_reason"] == "done" and info["final"] == {"success": 0.0} and info["steps"] == 7
+    assert [int(r["step"]) for r in replay(tmp_path / "done") if r["synth/valid"]] == [0, 3, 4]
 
 
 def test_rate_limiter_sleeps_to_the_period_and_counts_overruns():

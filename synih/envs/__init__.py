@@ -9,7 +9,7 @@ from synih.envs import quiet, render
 render.configure_gl_backend()  # must precede the first robosuite/mujoco import
 quiet.import_robosuite()  # without its announcements of robots and wrappers synih does not use
 
-__all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "SimRobot", "env_factory", "make_env"]
+__all__ = ["TASKS", "EnvConfig", "RobosuiteEnv", "RobotEnv", "SimRobot", "env_factory", "make_env"]
 
 
 def __getattr__(name):
@@ -17,6 +17,10 @@ def __getattr__(name):
         from synih.envs.sim_robot import SimRobot
 
         return SimRobot
+    if name == "RobotEnv":
+        from synih.envs.robot_env import RobotEnv
+
+        return RobotEnv
     if name in __all__:
         from synih.envs import robosuite_env
 

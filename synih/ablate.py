@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import shlex
 import subprocess
@@ -205,9 +204,8 @@ def compose_config(overrides):
 
 # ------------------------------------------------------------------------------------ running
 def _train(cmd: list[str], what: str) -> None:
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     print(f"[ablate] {what}: {shlex.join(cmd)}", flush=True)
-    rc = subprocess.run(cmd, env=env).returncode
+    rc = subprocess.run(cmd).returncode  # the job chooses its GL backend as it imports synih.envs
     if rc != 0:
         raise RuntimeError(f"[ablate] {what} failed (exit {rc}): {shlex.join(cmd)}")
 

@@ -285,6 +285,13 @@ def synth_ih_prob(cfg: DictConfig, cameras: tuple[str, ...]) -> float:
     return float(cfg.policy.train.get("synth_ih_prob") or 0.0) if keys.EYE_IN_HAND in cameras else 0.0
 
 
+def image_hw(cfg: DictConfig) -> tuple[int, int]:
+    """(H, W) of the policy's images: the env's square renders, or a real-robot task's recorded
+    size (``task.image_hw``)."""
+    size = int(cfg.env.image_size)
+    return tuple(int(v) for v in (cfg.task.get("image_hw") or (size, size)))
+
+
 CHECKPOINT_KEYS = ("checkpoint_every", "keep_checkpoints")  # when a run writes checkpoints and how many it keeps
 
 
@@ -294,9 +301,10 @@ def policy_spec(cfg: DictConfig, cameras: tuple[str, ...], data_fp: dict, synth:
     policy = _plain(cfg.policy)
     for key in ("synth_ih_prob", *CHECKPOINT_KEYS):  # the synthesizer is in ``synth``; checkpoints do not change the model
         policy["train"].pop(key, None)
+    hw = image_hw(cfg)
     spec = {"task": cfg.task.name, "data": data_fp, "cameras": list(cameras),
             "backbone": _plain(cfg.backbone), "policy": policy, "pred_horizon": cfg.task.pred_horizon,
-            "image_size": _plain(cfg.task.get("image_hw")) or cfg.env.image_size, "seed": cfg.seed}
+            "image_size": list(hw) if cfg.task.get("image_hw") else hw[0], "seed": cfg.seed}
     if synth:
         spec["synth_ih"] = synth
     return spec
@@ -310,10 +318,8 @@ def policy_configs(cfg: DictConfig, cameras: tuple[str, ...] | None = None):
 
     model = {k: v for k, v in _plain(cfg.policy).items() if k not in ("train", "batch_size")}
     backbone = {k: v for k, v in _plain(cfg.backbone).items() if k != "name"}
-    size = int(cfg.env.image_size)
-    hw = tuple(int(v) for v in (cfg.task.get("image_hw") or (size, size)))  # real-robot tasks: the recorded size
     policy_cfg = dataclass_from(PolicyConfig, {**model, **backbone}, "policy/backbone", objective=cfg.backbone.name,
-                                image_size=hw, pred_horizon=int(cfg.task.pred_horizon),
+                                image_size=image_hw(cfg), pred_horizon=int(cfg.task.pred_horizon),
                                 cameras=tuple(cameras or cfg.views.policy_cameras))
     train = {k: v for k, v in _plain(cfg.policy.train).items() if k != "synth_ih_prob"}
     trainer_cfg = dataclass_from(TrainerConfig, train, "policy.train", device=resolve_device(cfg.device))
@@ -743,7 +749,7 @@ def sweep_position() -> str:
 # --------------------------------------------------------------------------------- entry
 def run(cfg: DictConfig) -> None:
     """Check the whole config, then run ``cfg.stage`` (see module docstring)."""
-    from synih.envs.quiet import quiet_logs
+    from synih.envs.quiet import quiet_logs  # importing synih.envs chooses the GL backend (synih.envs.render)
 
     quiet_logs()
     check_config(cfg)
@@ -754,7 +760,6 @@ def run(cfg: DictConfig) -> None:
     torch.set_num_threads(int(cfg.get("threads") or default_threads(concurrent)))
     if cfg.device == "auto" and concurrent > 1 and torch.cuda.device_count() > 1:
         torch.cuda.set_device(slot % torch.cuda.device_count())  # concurrent local jobs spread over the GPUs
-    os.environ.setdefault("MUJOCO_GL", "egl")
     stage = cfg.stage
     if stage == "collect":
         stage_collect(cfg)

@@ -67,7 +67,7 @@ BAD_SETTINGS = [  # override -> the one line that names it
     ("nvs.model.image_size=17", "NVSConfig 'small': image_size 17 must be a multiple of 4"),
     ("+policy.train.nmu_steps=3", "config policy.train: unknown key(s) ['nmu_steps']"),
     ("+nvs.train.budget=3", "config nvs.train: unknown key(s) ['budget']"),
-    ("stage=bogus", "stage='bogus': expected one of collect, nvs, distill, policy, eval, all"),
+    ("stage=bogus", "stage='bogus': expected one of collect, nvs, distill, policy, eval, curve, all"),
 ]
 
 

@@ -13,7 +13,7 @@ defaults:
 stage: all            # collect | nvs | distill | policy | eval | curve | all (all: run each stage whose artifact is missing)
 seed: 0
 device: auto          # auto -> cuda if available, else cpu
-threads: null         # torch CPU threads (null: half the cores, shared between the jobs hydra/launcher=joblib runs at once; all cores collapse 4x beside another job)
+threads: null         # torch CPU threads (null: all the cores, split between the jobs hydra/launcher=joblib runs at once; jobs started side by side by hand: threads=1 each)
 
 task:                 # defaults shared by every task; a task file overrides only what differs
   robot: Panda

@@ -695,13 +695,13 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def default_threads(concurrent: int = 1, cores: int | None = None) -> int:
-    """torch threads of a job when ``threads`` is null: half the cores, shared by the jobs the
-    launcher runs at once. All-core threads collapse when another job shares the cores (2 cores,
-    policy training, bench/cpu_threads.py: 0.17 s/step alone but 0.71 beside a second such job,
-    against 0.22 and 0.28 with one thread), so two jobs of this size fill a machine without
-    oversubscribing it."""
+    """torch threads of a job when ``threads`` is null: the cores, split between the jobs the
+    launcher runs at once (``hydra/launcher=joblib``). A lone job takes them all (2 cores: the
+    policy step 0.17 s against 0.22 s with one thread, the synthesizer's ~1.6x faster). Jobs
+    started side by side by hand must say ``threads=1``: all-core threads collapse beside another
+    such job (bench/cpu_threads.py: 0.71 s/step each, against 0.28 with one thread each)."""
     cores = cores or os.cpu_count() or 1
-    return max(1, cores // (2 * max(1, concurrent)))
+    return max(1, cores // max(1, concurrent))
 
 
 def launcher_slot() -> tuple[int, int]:

@@ -115,7 +115,7 @@ def test_cli_refuses_demonstrations_of_another_task(tmp_path):
     assert demos.read_bytes() == before and sorted(p.name for p in (tmp_path / "can").iterdir()) == ["demos.hdf5"]
 
 
-def test_default_threads_leave_room_for_a_second_job():
+def test_default_threads_split_the_cores_between_concurrent_jobs():
     from synih.pipeline import default_threads
 
-    assert [default_threads(1, 2), default_threads(1, 16), default_threads(2, 16), default_threads(4, 2)] == [1, 8, 4, 1]
+    assert [default_threads(1, 2), default_threads(1, 16), default_threads(2, 16), default_threads(4, 2)] == [2, 16, 8, 1]

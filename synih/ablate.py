@@ -339,7 +339,8 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.images import image_grid, write_png
-    from synih.pipeline import SynthesisFactory, demos_path, resolve_device, stage_nvs
+    from synih.pipeline import demos_path, resolve_device, stage_nvs
+    from synih.transforms import SynthesisFactory
 
     synthesized = set(synthesized_views(ablation.views))
     by_variant = {j.variant: j for j in jobs if j.views in synthesized}

@@ -198,18 +198,6 @@ def synthesizer_dir(cfg: DictConfig) -> Path:
     return stage_nvs(cfg)
 
 
-def synthesis_kwargs(sampler: dict) -> dict:
-    """``nvs.sampler`` -> NVSModule keyword arguments. ``student`` samples with the student's own
-    config defaults (its few DDIM steps, no guidance)."""
-    if sampler.get("name") == "student":
-        kw = dict(sampler="ddim", num_steps=None, guidance_scale=None, guidance_steps=None)
-    else:
-        kw = dict(sampler=sampler.get("name", "ddim"), num_steps=sampler.get("num_steps"),
-                  guidance_scale=sampler.get("guidance_scale"), guidance_steps=sampler.get("guidance_steps"))
-    return {**kw, "amp": sampler.get("amp"), "attention": sampler.get("attention", "sdpa"),
-            "compile": sampler.get("compile", False)}
-
-
 def nvs_configs(cfg: DictConfig):
     """(NVSConfig, NVSTrainerConfig) from ``nvs`` (each validated)."""
     from synih.modules.nvs import NVSConfig
@@ -350,6 +338,7 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
     policy_cfg, trainer_cfg = policy_configs(cfg, cameras)
     if synth is not None:
         from synih.training.cotrain import synthesized_in_hand
+        from synih.transforms import synthesis_kwargs
 
         kw = {k: v for k, v in synthesis_kwargs(sampler).items() if k != "compile"}
         key = f"{synth['nvs']}-{config_hash({**sampler, 'noise': 'per_frame', 'calls': 'per_frame'})}"  # NVSModule's per-frame synthesis
@@ -413,6 +402,8 @@ def in_hand_transform(cfg: DictConfig):
     None where the env renders what the policy reads."""
     transform = None
     if cfg.views.in_hand_source == "nvs":
+        from synih.transforms import SynthesisFactory
+
         transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
     return with_pose_noise(cfg, transform)
 
@@ -550,6 +541,7 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
     dataset, and of its two baselines (agent view resized, mean training in-hand image)."""
     from synih.modules.nvs import load_nvs
     from synih.nvs_eval import evaluate_nvs
+    from synih.transforms import synthesis_kwargs
 
     buffer, _ = _buffer(cfg)
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
@@ -560,32 +552,6 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
     return {"psnr": nvs["psnr"], "ssim": nvs["ssim"], "psnr_mask": nvs["psnr_mask"], "ssim_mask": nvs["ssim_mask"],
             "baselines": {k: v for k, v in m["metrics"].items() if k != "nvs"}, "frames": m["frames"],
             "num_steps": m["num_steps"]}
-
-
-class SynthesisFactory:
-    """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
-    where the batched env's observations arrive); keeps the time spent per synthesized frame."""
-
-    def __init__(self, nvs_dir: str, sampler: dict, device: str):
-        self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
-        self.transforms = []
-
-    def __call__(self):
-        from synih.modules.nvs import NVSModule, load_nvs
-        from synih.transforms import SynthesizeInHand
-
-        model = load_nvs(self.nvs_dir)
-        if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
-            raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
-                             "factory from synih.pipeline.synthesizer_dir(cfg)")
-        module = NVSModule(model, **synthesis_kwargs(self.sampler))
-        transform = SynthesizeInHand(module, device=self.device)
-        self.transforms.append(transform)
-        return transform
-
-    def ms_per_frame(self) -> float:
-        frames = sum(t.frames for t in self.transforms)
-        return 1000.0 * sum(t.seconds for t in self.transforms) / max(frames, 1)
 
 
 # --------------------------------------------------------------------------------- calibration noise
@@ -601,7 +567,7 @@ def pose_noise_fields(cfg: DictConfig) -> dict:
     return {"pose_noise": pose_noise(cfg)} if cfg.views.in_hand_source == "nvs" else {}
 
 
-def with_pose_noise(cfg: DictConfig, factory: "SynthesisFactory | None"):
+def with_pose_noise(cfg: DictConfig, factory):
     """``factory`` unchanged for the exact pose, else a :class:`PoseNoiseFactory` around it."""
     noise = pose_noise(cfg)
     if noise["rot_deg"] == 0 and noise["trans_mm"] == 0:
@@ -609,30 +575,9 @@ def with_pose_noise(cfg: DictConfig, factory: "SynthesisFactory | None"):
     if factory is None:
         raise ValueError(f"eval.pose_noise={noise}: views={cfg.views.name} synthesizes nothing, so a pose error "
                          "changes nothing (use a view config whose in_hand_source is nvs)")
+    from synih.transforms import PoseNoiseFactory
+
     return PoseNoiseFactory(factory, **noise)
-
-
-class PoseNoiseFactory:
-    """Factory of ``Compose(PerturbPose, synthesis transform)``: the synthesizer reads T_AV->IH
-    with a hand-eye calibration error of fixed size. The k-th transform built gets the seed
-    (seed, k), so batches of a ParallelEnv evaluation draw different errors."""
-
-    def __init__(self, synthesis: SynthesisFactory, rot_deg: float, trans_mm: float, seed: int = 0):
-        self.synthesis, self.rot_deg, self.trans_mm, self.seed = synthesis, rot_deg, trans_mm, seed
-        self.built = 0
-
-    def __call__(self):
-        import numpy as np
-        from torchrl.envs.transforms import Compose
-
-        from synih.transforms import PerturbPose
-
-        seed = int(np.random.SeedSequence([self.seed, self.built]).generate_state(1)[0])
-        self.built += 1
-        return Compose(PerturbPose(self.rot_deg, self.trans_mm, seed=seed), self.synthesis())
-
-    def ms_per_frame(self) -> float:
-        return self.synthesis.ms_per_frame()
 
 
 # --------------------------------------------------------------------------------- config check

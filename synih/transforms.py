@@ -9,7 +9,8 @@ obs_horizon, ...]); the frames of all envs and window slots go through the model
 (no_grad), and a frame whose inputs equal one of the previous call's is reused, not synthesized
 again (a window that overlaps the last query's, or the reset's repeated padding frames).
 ``PerturbPose`` (the calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
-per episode before the synthesis transform reads it.
+per episode before the synthesis transform reads it. ``SynthesisFactory`` and
+``PoseNoiseFactory`` build them from plain arguments (picklable, for evaluation's workers).
 """
 
 from __future__ import annotations
@@ -17,14 +18,15 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite
-from torchrl.envs.transforms import ModuleTransform, Transform
+from torchrl.envs.transforms import Compose, ModuleTransform, Transform
 
 from synih import keys
 from synih.geometry import make_se3
-from synih.modules.nvs import NVSModule, frame_signatures
+from synih.modules.nvs import NVSModule, frame_signatures, load_nvs
 
 
 class SynthesizeInHand(ModuleTransform):
@@ -168,3 +170,59 @@ class PerturbPose(Transform):
         if self.in_keys[0] not in observation_spec.keys(True, True):
             raise KeyError(f"PerturbPose: the env's observation spec has no {self.in_keys[0]} (the pose to perturb)")
         return observation_spec
+
+
+# ------------------------------------------------------------------------------ factories
+# Evaluation builds its transforms in the process where the batched env's observations arrive:
+# these picklable factories carry plain arguments there (a model directory, the sampler's settings).
+def synthesis_kwargs(sampler: dict) -> dict:
+    """``nvs.sampler`` -> NVSModule keyword arguments. ``student`` samples with the student's own
+    config defaults (its few DDIM steps, no guidance)."""
+    if sampler.get("name") == "student":
+        kw = dict(sampler="ddim", num_steps=None, guidance_scale=None, guidance_steps=None)
+    else:
+        kw = dict(sampler=sampler.get("name", "ddim"), num_steps=sampler.get("num_steps"),
+                  guidance_scale=sampler.get("guidance_scale"), guidance_steps=sampler.get("guidance_steps"))
+    return {**kw, "amp": sampler.get("amp"), "attention": sampler.get("attention", "sdpa"),
+            "compile": sampler.get("compile", False)}
+
+
+class SynthesisFactory:
+    """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
+    where the batched env's observations arrive); keeps the time spent per synthesized frame."""
+
+    def __init__(self, nvs_dir: str, sampler: dict, device: str):
+        self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
+        self.transforms = []
+
+    def __call__(self):
+        model = load_nvs(self.nvs_dir)
+        if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
+            raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
+                             "factory from the student's directory (python train.py stage=distill)")
+        module = NVSModule(model, **synthesis_kwargs(self.sampler))
+        transform = SynthesizeInHand(module, device=self.device)
+        self.transforms.append(transform)
+        return transform
+
+    def ms_per_frame(self) -> float:
+        frames = sum(t.frames for t in self.transforms)
+        return 1000.0 * sum(t.seconds for t in self.transforms) / max(frames, 1)
+
+
+class PoseNoiseFactory:
+    """Factory of ``Compose(PerturbPose, synthesis transform)``: the synthesizer reads T_AV->IH
+    with a hand-eye calibration error of fixed size. The k-th transform built gets the seed
+    (seed, k), so batches of a ParallelEnv evaluation draw different errors."""
+
+    def __init__(self, synthesis: SynthesisFactory, rot_deg: float, trans_mm: float, seed: int = 0):
+        self.synthesis, self.rot_deg, self.trans_mm, self.seed = synthesis, rot_deg, trans_mm, seed
+        self.built = 0
+
+    def __call__(self):
+        seed = int(np.random.SeedSequence([self.seed, self.built]).generate_state(1)[0])
+        self.built += 1
+        return Compose(PerturbPose(self.rot_deg, self.trans_mm, seed=seed), self.synthesis())
+
+    def ms_per_frame(self) -> float:
+        return self.synthesis.ms_per_frame()

@@ -124,7 +124,8 @@ def test_partial_reset_redraws_only_the_rows_starting_an_episode():
 
 
 def test_pipeline_hook_puts_the_error_before_synthesis_and_the_env_specs_check(lift, tmp_path):
-    from synih.pipeline import PoseNoiseFactory, SynthesisFactory, pose_noise_fields, with_pose_noise
+    from synih.pipeline import pose_noise_fields, with_pose_noise
+    from synih.transforms import PoseNoiseFactory, SynthesisFactory
 
     nvs_dir = tiny_nvs_dir(tmp_path / "nvs")
     cfg = compose_config(["views=av_synih", "eval.pose_noise.rot_deg=1", "eval.pose_noise.trans_mm=5"])

@@ -15,7 +15,6 @@ from synih import keys
 from synih.data.buffer import load_buffer
 from synih.modules.checkpoint import load_extra_state
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, load_nvs, nvs_batch
-from synih.pipeline import synthesis_kwargs
 from synih.training.nvs_distill import (
     DistillConfig,
     StudentDistiller,
@@ -23,6 +22,7 @@ from synih.training.nvs_distill import (
     sampler_rollout,
     student_from_teacher,
 )
+from synih.transforms import synthesis_kwargs
 
 TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
             unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,

@@ -102,10 +102,12 @@ def apply(variant: str, trainer, model, compile_s: list) -> None:
         trainer.scheduler = get_scheduler("constant", trainer.optimizer)
     elif variant == "compile":
         t0 = time.perf_counter()
+        # static shapes (training batches are all one size); dynamic ones fail on the sampler's
+        # torch.randn of a symbolic shape in torch 2.13
         if hasattr(trainer, "policy"):
-            trainer.model = torch.compile(trainer.model)
+            trainer.model = torch.compile(trainer.model, dynamic=False)
         else:
-            model.unet = torch.compile(model.unet)
+            model.unet = torch.compile(model.unet, dynamic=False)
         compile_s.append(time.perf_counter() - t0)  # lazy: the real cost lands in the warm-up steps
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from conftest import TINY_NVS
 from omegaconf import DictConfig, OmegaConf
 from PIL import Image
 from tensordict import TensorDict
@@ -39,9 +40,7 @@ from synih.report import sweep_bars
 from synih.transforms import PerturbPose, SynthesizeInHand
 
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
-TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
-            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
-            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=1)
+TINY = TINY_NVS
 JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 3}
 
 

@@ -29,8 +29,7 @@ def _artifact(root: Path, kind: str, name: str, spec: dict) -> Path:
 def test_readme_python_api_example_runs_as_printed(tmp_path, monkeypatch, capsys):
     import dataclasses
 
-    from test_rollout import tiny_policy
-    from test_video import tiny_synthesis
+    from conftest import tiny_policy, tiny_synthesis
 
     from synih.modules.checkpoint import save_checkpoint
     from synih.modules.nvs import save_nvs

@@ -9,6 +9,7 @@ import math
 
 import pytest
 import torch
+from conftest import TINY_NVS
 from tensordict import TensorDict
 
 from synih import keys
@@ -24,9 +25,7 @@ from synih.training.nvs_distill import (
 )
 from synih.transforms import synthesis_kwargs
 
-TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
-            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
-            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=2)
+TINY = {**TINY_NVS, "num_inference_steps": 2}
 FAST = dict(teacher_steps=3, teacher_guidance=3.0, num_pairs=8, teacher_batch_size=8, batch_size=4, lr=1e-3,
             warmup_steps=0, amp="none", log_every=1, val_frames=4)
 

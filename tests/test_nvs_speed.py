@@ -10,14 +10,13 @@ import math
 import bench_scripts
 import pytest
 import torch
+from conftest import TINY_NVS
 from tensordict import TensorDict
 
 from synih import keys
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule, save_nvs
 
-TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
-            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
-            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=2)
+TINY = {**TINY_NVS, "num_inference_steps": 2}
 
 
 def _bench():

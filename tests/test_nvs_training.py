@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_NVS
 from PIL import Image
 
 from synih import keys
@@ -20,9 +21,7 @@ from synih.nvs_eval import evaluate_nvs, format_tables, timed_sample
 from synih.training.nvs_trainer import NVSTrainer, NVSTrainerConfig, train_nvs
 
 SIZE = 32
-TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
-            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
-            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=2)
+TINY = {**TINY_NVS, "num_inference_steps": 2}
 FAST = dict(batch_size=4, lr=1e-3, warmup_steps=0, amp="none", val_frames=6, val_batch_size=6, val_steps=2,
             grid_rows=2, log_every=1)
 

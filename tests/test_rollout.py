@@ -11,28 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import VIEW_CAMERAS
+from conftest import VIEW_CAMERAS, tiny_policy
 from tensordict import TensorDict
 
 from synih import keys
 from synih.envs import EnvConfig, RobosuiteEnv, make_env
-from synih.modules.policy import PROPRIO_DIMS, PolicyConfig, VisuomotorPolicy
+from synih.modules.policy import PolicyConfig
 from synih.modules.policy_module import ACTION_CHUNK, PolicyActor
 from synih.rollout import evaluate_policy, first_episode_success, make_eval_env, run_trial, trial_seed
-
-
-def tiny_policy(views: str = "av_gtih") -> VisuomotorPolicy:
-    cfg = PolicyConfig(
-        cameras=VIEW_CAMERAS[views], image_size=(32, 32), action_dim=7, obs_horizon=2, pred_horizon=8,
-        n_action_steps=4, width=8, stem_pool=False, feature_dim=16, num_keypoints=8, down_dims=(16, 32),
-        time_embed_dim=16, num_inference_steps=2,
-    )  # fmt: skip
-    torch.manual_seed(0)
-    # normalizer ranges of the right order of magnitude for Lift (two rows: min, max)
-    ranges = {keys.ACTION: (-1.0, 1.0), keys.EEF_POS: (-0.3, 1.2), keys.EEF_QUAT: (-1.0, 1.0), keys.GRIPPER_QPOS: (-0.05, 0.05)}
-    dims = {keys.ACTION: 7, **PROPRIO_DIMS}
-    data = TensorDict({k: torch.tensor([[lo] * dims[k], [hi] * dims[k]]) for k, (lo, hi) in ranges.items()}, batch_size=[2])
-    return VisuomotorPolicy(cfg).fit_normalizers(data).eval()
 
 
 def env_config(views: str = "av_gtih") -> EnvConfig:

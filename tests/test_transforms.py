@@ -7,7 +7,7 @@ import functools
 
 import pytest
 import torch
-from conftest import VIEW_CAMERAS
+from conftest import TINY_NVS, VIEW_CAMERAS
 from torchrl.envs import ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import Compose
 from torchrl.envs.utils import check_env_specs
@@ -17,9 +17,7 @@ from synih.envs import EnvConfig, make_env
 from synih.modules.nvs import NVSConfig, NVSModel, NVSModule
 from synih.transforms import PerturbPose, SynthesizeInHand
 
-TINY = dict(name="test", image_size=16, latent="pixel", unet_channels=(32, 64), unet_attention=(False, True),
-            unet_heads=2, clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2,
-            clip_mlp_dim=64, embed_dim=32, prediction_type="sample", zero_terminal_snr=True, num_inference_steps=1)
+TINY = TINY_NVS
 ENV = EnvConfig(env_name="Lift", image_size=24, render_cameras=VIEW_CAMERAS["av"], horizon=20, seed=0)
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_policy, tiny_synthesis
 from tensordict import TensorDict
 
 from synih import keys
@@ -60,21 +61,7 @@ def test_recorder_keeps_each_rows_first_episode_only():
 # --- recorded evaluation trials ------------------------------------------------------------------
 
 
-def tiny_synthesis():
-    from zeronvs_fixture import tiny_config
-
-    from synih.modules.nvs import NVSConfig, NVSModel, NVSModule
-    from synih.transforms import SynthesizeInHand
-
-    torch.manual_seed(0)
-    cfg = NVSConfig(**{**tiny_config().to_dict(), "latent": "pixel", "image_size": 16, "unet_channels": (32, 64),
-                       "unet_attention": (False, True)})
-    return SynthesizeInHand(NVSModule(NVSModel(cfg), num_steps=1, seed=0))
-
-
 def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_real_in_hand():
-    from test_rollout import tiny_policy
-
     from synih.envs import EnvConfig, make_env
     from synih.modules.policy_module import PolicyActor
     from synih.rollout import make_eval_env, real_in_hand_env, run_trial
@@ -103,8 +90,6 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
 
 
 def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only(tmp_path, monkeypatch):
-    from test_rollout import tiny_policy
-
     from synih.envs import EnvConfig, RobosuiteEnv
     from synih.rollout import evaluate_policy
 
@@ -122,8 +107,6 @@ def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only
 
 
 def test_every_recorded_trial_on_one_worker_has_a_frame_per_env_step(tmp_path):
-    from test_rollout import tiny_policy
-
     from synih.envs import EnvConfig
     from synih.rollout import evaluate_policy
 

@@ -1,6 +1,6 @@
 """Training speed on this CPU: one policy and one NVS training step, today's settings against what torch offers.
 
-    .venv/bin/python bench/train_speed.py [--steps 8] [--repeats 3] [--threads 1] [--compile]
+    .venv/bin/python bench/train_speed.py [--steps 8] [--repeats 3] [--threads 1] [--compile] [--nvs-sizes 32,64]
 
 The real trainers (``PolicyTrainer``, ``NVSTrainer``) with the settings ``python train.py``
 composes (CPU profile, Lift: the dual-view policy and the small synthesizer) take ``--steps``
@@ -17,7 +17,10 @@ rounds so that load drift hits all of them alike:
 - ``compile`` (with ``--compile``): ``torch.compile`` of the policy / the NVS UNet; its one-time
   compile seconds are reported apart.
 
-Prints the median ms per step, the ratio to ``today`` (< 1 is faster) and peak RSS.
+Prints the median ms per step, the ratio to ``today`` (< 1 is faster) and peak RSS. With
+``--nvs-sizes``, the NVS step is timed with today's settings at each model resolution
+(``nvs.model.image_size``) instead, as ratios to the first: what sets the step counts of synthesizers
+compared at equal training time.
 """
 
 from __future__ import annotations
@@ -67,15 +70,17 @@ def policy_trainer(variant: str, tmp: str):
     return PolicyTrainer(policy, trainer_cfg, tmp), policy, batch
 
 
-def nvs_trainer(variant: str, tmp: str):
-    """The CPU profile's synthesizer and its trainer, one batch of random frames."""
+def nvs_trainer(variant: str, tmp: str, image_size: int | None = None):
+    """The CPU profile's synthesizer (at model resolution ``image_size``, default the config's)
+    and its trainer, one batch of random frames."""
     import dataclasses
 
     from synih.modules.nvs import NVSModel
     from synih.pipeline import nvs_configs
     from synih.training.nvs_trainer import NVSTrainer
 
-    cfg = profile_config()
+    size_override = () if image_size is None else (f"nvs.model.image_size={image_size}",)
+    cfg = profile_config(("task=lift", "views=av_gtih", *size_override))
     nvs_cfg, trainer_cfg = nvs_configs(cfg)
     torch.manual_seed(0)
     model = NVSModel(nvs_cfg)
@@ -111,9 +116,12 @@ def apply(variant: str, trainer, model, compile_s: list) -> None:
         compile_s.append(time.perf_counter() - t0)  # lazy: the real cost lands in the warm-up steps
 
 
-def time_variant(kind: str, variant: str, steps: int, compile_s: list) -> float:
+def time_variant(kind: str, variant: str, steps: int, compile_s: list, image_size: int | None = None) -> float:
     with tempfile.TemporaryDirectory() as tmp:
-        trainer, model, batch = (policy_trainer if kind == "policy" else nvs_trainer)(variant, tmp)
+        if kind == "policy":
+            trainer, model, batch = policy_trainer(variant, tmp)
+        else:
+            trainer, model, batch = nvs_trainer(variant, tmp, image_size)
         apply(variant, trainer, model, compile_s)
         t0 = time.perf_counter()
         for _ in range(2):
@@ -134,6 +142,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--nvs-sizes", default=None, help="comma-separated NVS model resolutions to time (e.g. 32,64)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     import os
@@ -141,6 +150,18 @@ def main() -> None:
     variants = VARIANTS + (("compile",) if a.compile else ())
     load0 = os.getloadavg()[0]
     print(f"torch {torch.__version__}, {a.threads} thread(s), load average {load0:.2f}")
+    if a.nvs_sizes:
+        sizes = [int(x) for x in a.nvs_sizes.split(",")]
+        med = {n: [] for n in sizes}
+        for _ in range(a.repeats):
+            for n in sizes:
+                med[n].append(time_variant("nvs", "today", a.steps, [], n))
+        ms = {n: 1e3 * statistics.median(m) for n, m in med.items()}
+        print(f"{'NVS px':>6s} {'ms/step':>8s} {'vs ' + str(sizes[0]) + ' px':>9s}")
+        for n in sizes:
+            print(f"{n:6d} {ms[n]:8.1f} {ms[n] / ms[sizes[0]]:9.2f}", flush=True)
+        print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB; load average {os.getloadavg()[0]:.2f} after")
+        return
     print(f"{'model':7s} {'variant':14s} {'ms/step':>8s} {'vs today':>8s}")
     for kind in ("policy", "nvs"):
         med, compile_s = {v: [] for v in variants}, []

@@ -59,6 +59,17 @@ policy:              # the policy architecture (PolicyConfig) + its training; pa
     log_every: 100
     synth_ih_prob: 0.0  # > 0 (beyond the paper; set results.arm): swap a window's in-hand images for the synthesizer's with this probability
 
+nvs:                 # shared by every nvs= (the group file holds the model, training and sampler)
+  pretrain:           # a multi-task prior, adapted to this task by nvs.train (finetune: full | lora)
+    tasks: null       # e.g. [can,square,stack,coffee,mug_cleanup]: trained from scratch on their data.root demos
+    num_steps: null   # the prior's training steps (null: nvs.train.num_steps)
+  train:
+    num_demos: null   # train on the first N training demonstrations only (null: all)
+    finetune: full    # full | lora: how a base (nvs.base, nvs.checkpoint, nvs.pretrain) is adapted
+    lora_rank: 16     # LoRA on the UNet's attention projections: a rank the small UNet fits
+    lora_alpha: 32    #   (nvs=zeronvs: the paper's 128 / 256)
+    lora_dropout: 0.1
+
 eval:
   num_seeds: 50       # seeds seed_start.. (demonstrations use seeds >= 10_000_000)
   seed_start: 0

@@ -155,11 +155,22 @@ def train_logged(cfg: DictConfig, art, run_name: str, total_steps: int, subdir: 
 _SAMPLER_SPEED_KEYS = ("guidance_steps", "amp", "attention", "compile")
 
 
+_LORA_KEYS = ("finetune", "lora_rank", "lora_alpha", "lora_dropout")
+
+
 def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
     out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
     nvs = _plain(cfg.nvs)
     nvs.pop("distill", None)
+    if not pretrain_tasks(cfg):  # the settings at their defaults leave the hash as it was
+        nvs.pop("pretrain", None)
+    train = nvs.get("train") if isinstance(nvs.get("train"), dict) else {}
+    if train.get("num_demos") is None:
+        train.pop("num_demos", None)
+    if train.get("finetune", "full") == "full":  # the LoRA settings do not shape a fully trained model
+        for key in _LORA_KEYS:
+            train.pop(key, None)
     if isinstance(nvs.get("sampler"), dict):
         sampler = {k: v for k, v in nvs["sampler"].items() if k not in _SAMPLER_SPEED_KEYS}
         if sampler.get("name") == "student":
@@ -217,12 +228,16 @@ def stage_nvs(cfg: DictConfig) -> Path:
     if cfg.nvs.get("frozen"):  # the base synthesizer as it is (pretrained vs fine-tuned)
         return frozen_nvs(cfg)
     buffer, fp = _buffer(cfg)
-    art = Artifact(cfg.artifacts.root, "nvs", nvs_spec(cfg, fp))
+    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
+    spec = nvs_spec(cfg, fp)
+    if pretrain_tasks(cfg):
+        base = stage_nvs_prior(cfg)
+        spec["prior"] = base.parent.name  # the prior's own hash: its tasks' data and settings
+    art = Artifact(cfg.artifacts.root, "nvs", spec)
     if art.done:
         print(f"[nvs] reusing {art.dir}")
         return art.dir / "nvs"
     nvs_cfg, trainer_cfg = nvs_configs(cfg)
-    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
 
     train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs",
                  lambda d, logger: train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger,
@@ -239,9 +254,12 @@ def frozen_nvs(cfg: DictConfig) -> Path:
     from synih.modules.nvs import NVSConfig, save_nvs
     from synih.training.nvs_trainer import load_base_model
 
+    if pretrain_tasks(cfg):
+        return stage_nvs_prior(cfg)
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
     if not base:
-        raise ValueError("nvs.frozen=true needs nvs.base=DIR or nvs.checkpoint=PATH (the synthesizer to use as it is)")
+        raise ValueError("nvs.frozen=true needs nvs.base=DIR, nvs.checkpoint=PATH or nvs.pretrain.tasks (the synthesizer "
+                         "to use as it is)")
     path = Path(base)
     if path.is_dir():
         print(f"[nvs] using {path} as it is (nvs.frozen)")
@@ -251,6 +269,60 @@ def frozen_nvs(cfg: DictConfig) -> Path:
     art = Artifact(cfg.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": _plain(cfg.nvs)})
     nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
     art.build(lambda d: save_nvs(d / "nvs", load_base_model(path, nvs_cfg)))
+    return art.dir / "nvs"
+
+
+# ------------------------------------------------------------------------ multi-task prior
+def pretrain_tasks(cfg: DictConfig) -> list[str]:
+    """``nvs.pretrain.tasks``: the tasks the multi-task prior is trained on ([] when none)."""
+    return [str(t) for t in ((cfg.nvs.get("pretrain") or {}).get("tasks") or [])]
+
+
+def prior_demos(cfg: DictConfig, task: str) -> Path:
+    """``data.root/<task>/demos.hdf5`` of a prior task; these are not collected here, since the
+    prior's tasks have their own settings (``conf/task/<task>.yaml``)."""
+    path = Path(cfg.data.root) / task / "demos.hdf5"
+    if not path.is_file():
+        raise FileNotFoundError(f"nvs.pretrain.tasks: no demonstrations of {task} at {path}; collect them first: "
+                                f"python train.py stage=collect task={task} data.root={cfg.data.root}")
+    return path
+
+
+def prior_configs(cfg: DictConfig):
+    """(NVSConfig, NVSTrainerConfig, trainer settings) of the prior: ``nvs=``'s model and training,
+    from scratch (``finetune=full``) on every demonstration, for ``nvs.pretrain.num_steps``."""
+    nvs_cfg, trainer_cfg = nvs_configs(cfg)
+    steps = (cfg.nvs.get("pretrain") or {}).get("num_steps") or trainer_cfg.num_steps
+    train = {k: v for k, v in (_plain(cfg.nvs.train) or {}).items() if k not in (*_LORA_KEYS, "num_demos")}
+    train.update(finetune="full", num_steps=int(steps))
+    trainer_cfg = dataclass_from(type(trainer_cfg), train, "nvs.train", device=trainer_cfg.device, seed=trainer_cfg.seed)
+    return nvs_cfg, trainer_cfg, train
+
+
+def stage_nvs_prior(cfg: DictConfig) -> Path:
+    """Train (or reuse) the multi-task prior: ``nvs=``'s synthesizer trained from scratch on the
+    pooled demonstrations of ``nvs.pretrain.tasks`` (each ``data.root/<task>/demos.hdf5``).
+    ZeroNVS's recipe at this scale - a prior of many scenes, then each task adapts it
+    (``stage_nvs`` with ``nvs.train.finetune=lora|full``). Leave the target task out of the list
+    to test it as the paper's prior is used: on a scene it never saw. Returns its model directory."""
+    from synih.artifacts import Artifact
+    from synih.data.buffer import MultiTaskFrames, fingerprint, load_buffer
+    from synih.training.nvs_trainer import train_nvs
+
+    tasks = pretrain_tasks(cfg)
+    paths = {task: prior_demos(cfg, task) for task in tasks}
+    nvs_cfg, trainer_cfg, train = prior_configs(cfg)
+    spec = {"tasks": tasks, "data": {task: fingerprint(p) for task, p in paths.items()},
+            "model": {"preset": cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {})}, "train": train,
+            "image_size": cfg.env.image_size, "seed": cfg.seed}
+    art = Artifact(cfg.artifacts.root, "nvs_prior", spec)
+    if art.done:
+        print(f"[nvs] reusing the prior {art.dir}")
+        return art.dir / "nvs"
+    frames = MultiTaskFrames({task: load_buffer(p) for task, p in paths.items()})
+    train_logged(cfg, art, f"nvs-prior-{'+'.join(tasks)}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs",
+                 lambda d, logger: train_nvs(frames, nvs_cfg, trainer_cfg, d, logger=logger),
+                 f"[nvs] trained the {cfg.nvs.name} prior on {', '.join(tasks)}")
     return art.dir / "nvs"
 
 
@@ -632,6 +704,13 @@ def check_config(cfg: DictConfig) -> None:
     policy_configs(cfg)
     if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
         nvs_configs(cfg)
+        if pretrain_tasks(cfg):
+            if cfg.nvs.get("base") or cfg.nvs.get("checkpoint"):
+                raise ValueError("config nvs.pretrain.tasks and nvs.base/nvs.checkpoint both name the base synthesizer; "
+                                 "give one")
+            _setting(cfg, "nvs.pretrain.num_steps", int, 1, none_ok=True)
+            for task in pretrain_tasks(cfg):
+                prior_demos(cfg, task)
         sampler = cfg.nvs.get("sampler") or {}
         if sampler.get("name", "ddim") not in SAMPLER_NAMES:
             raise ValueError(f"config nvs.sampler.name={sampler.get('name')!r}: expected one of {SAMPLER_NAMES}")

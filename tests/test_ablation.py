@@ -41,7 +41,7 @@ from synih.transforms import PerturbPose, SynthesizeInHand
 
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
 TINY = TINY_NVS
-JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 3}
+JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 4}
 
 
 def angle_deg(E: torch.Tensor) -> torch.Tensor:
@@ -182,13 +182,14 @@ def test_every_sweep_job_composes_a_valid_config(name, tmp_path):
             PerturbPose(noise["rot_deg"], noise["trans_mm"], noise["seed"])
     if ablation.base is not None:
         cfg = compose_config(ablation.base_overrides(["profile=smoke"]))
-        assert cfg.stage == "nvs" and cfg.task.name == "can"
+        assert cfg.stage == "nvs" and cfg.task.name not in cfg.nvs.pretrain.tasks  # a prior that never saw the target
 
 
 def test_dry_run_lists_the_jobs_and_bad_requests_fail_clearly(capsys):
     main(["pretrained_vs_finetuned", "profile=smoke", "--dry-run"])
     out = capsys.readouterr().out
-    assert "task=can stage=nvs" in out and out.count("hydra.run.dir=") == 3 and "++nvs.frozen=true" in out
+    assert "profile=smoke 'nvs.pretrain.tasks=[can,square,stack,coffee,mug_cleanup]' ++nvs.frozen=true stage=nvs" in out
+    assert out.count("hydra.run.dir=") == 4
     main(["calibration", "--dry-run", "--only", "exact,rot5deg"])
     assert capsys.readouterr().out.count("hydra.run.dir=") == 2
     with pytest.raises(ValueError, match="views"):

@@ -534,6 +534,35 @@ def test_nvs_frames_pair_both_views_of_one_frame(buffer):
     assert b[keys.fovy_key(keys.EYE_IN_HAND)][0, 0] == pytest.approx(np.deg2rad(75.0), abs=1e-4)
 
 
+def test_nvs_frames_of_the_first_demonstrations_only(buffer):
+    bounds = buffer.episodes("train")
+    first = buffer.nvs_source("train", num_episodes=1)
+    assert first.batch_size[0] == int(bounds[0, 1] - bounds[0, 0])
+    assert torch.equal(first[keys.IH_IMAGE], buffer.frames("train")[keys.IH_IMAGE][: int(bounds[0, 1])].as_subclass(torch.Tensor))
+    batch = buffer.nvs_frames("train", batch_size=16, generator=torch.Generator().manual_seed(0), num_episodes=1).sample()
+    assert set(batch[schema.EPISODE].tolist()) == {int(first[schema.EPISODE][0])}
+    assert buffer.nvs_source("train", num_episodes=len(bounds)).batch_size == buffer.frames("train").batch_size
+    for bad in (0, len(bounds) + 1):
+        with pytest.raises(ValueError, match=f"num_episodes={bad}, expected 1..{len(bounds)}"):
+            buffer.nvs_source("train", num_episodes=bad)
+
+
+def test_multi_task_frames_pool_the_tasks_and_share_the_held_out_set(buffer):
+    from synih.data.buffer import MultiTaskFrames
+
+    pooled = MultiTaskFrames({"lift": buffer, "lift_again": buffer})
+    assert pooled.splits == buffer.splits
+    n = buffer.frames("train").batch_size[0]
+    rb = pooled.nvs_frames("train", batch_size=4, generator=torch.Generator().manual_seed(0))
+    assert len(rb) == 2 * n and rb.sample().batch_size == (4,)
+    assert len(pooled.nvs_frames("train", num_episodes=1)) == 2 * int(buffer.episodes("train")[0].diff())
+    held_out = pooled.spaced_frames("valid", 6)  # three from each task
+    assert held_out.batch_size == (6,)
+    torch.testing.assert_close(held_out[:3][keys.IH_IMAGE], buffer.spaced_frames("valid", 3)[keys.IH_IMAGE])
+    with pytest.raises(ValueError, match="at least one"):
+        MultiTaskFrames({})
+
+
 # ------------------------------------------------------------------ parallel paths
 @pytest.mark.slow
 def test_parallel_collection_and_rerender_match_in_process(demos, tmp_path):

@@ -168,3 +168,40 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
     assert report.returncode == 0, report.stderr[-2000:]
     table = (tmp_path / "results" / "curves" / "curves.md").read_text()
     assert "| lift | " in table and "step 10" in table and "step 20" in table
+
+
+@pytest.mark.slow
+def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
+    """`nvs.pretrain.tasks`: a synthesizer trained on other tasks' demonstrations (its own cached
+    artifact), then adapted to the target task by LoRA or full fine-tuning; a second adaptation
+    reuses the prior; a missing prior task is a one-line error before any work."""
+    import torch
+
+    from synih.artifacts import find
+    from synih.modules.nvs import load_nvs
+
+    data = f"data.root={tmp_path / 'data'}"
+    assert "[collect] 3 demos" in _train(data, "stage=collect", "task=can", f"hydra.run.dir={tmp_path / 'can'}")
+    prior = ["stage=nvs", "nvs.pretrain.tasks=[can]", "nvs.pretrain.num_steps=10"]
+    lora = _train(data, *prior, "nvs.train.finetune=lora", "nvs.train.lora_rank=4", "nvs.train.lora_alpha=8",
+                  f"hydra.run.dir={tmp_path / 'lora'}")
+    assert "[nvs] trained the small prior on can" in lora and "[nvs] trained small on lift" in lora
+    full = _train(data, *prior, "nvs.train.num_demos=1", f"hydra.run.dir={tmp_path / 'full'}")
+    assert "[nvs] reusing the prior" in full and "[nvs] trained small on lift" in full
+
+    root = tmp_path / "data" / "artifacts"
+    (prior_entry,) = [p.parent for p in root.glob("nvs_prior/*/spec.json")]
+    spec = json.loads((prior_entry / "spec.json").read_text())
+    assert spec["tasks"] == ["can"] and spec["train"]["num_steps"] == 10 and spec["train"]["finetune"] == "full"
+    targets = find(root, "nvs", prior=prior_entry.name)
+    assert len(targets) == 2  # LoRA and full fine-tuning of the one prior
+    base = load_nvs(prior_entry / "nvs").state_dict()
+    for target in targets:
+        tuned = load_nvs(target / "nvs").state_dict()
+        assert tuned.keys() == base.keys() and any(not torch.equal(tuned[k], base[k]) for k in base)
+
+    missing = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", data, "stage=nvs",
+                              "nvs.pretrain.tasks=[stack]", f"hydra.run.dir={tmp_path / 'missing'}"],
+                             cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert missing.returncode != 0 and "Traceback" not in missing.stdout + missing.stderr
+    assert "no demonstrations of stack at" in missing.stderr and "stage=collect task=stack" in missing.stderr

@@ -1,15 +1,20 @@
-# a base synthesizer trained on another task (the CPU stand-in for pretrained
-# ZeroNVS), used as it is and LoRA-fine-tuned (rank 16 on the small UNet) on the target task,
-# next to the target-only model. `base` is trained first (stage=nvs with these overrides); its
-# model directory replaces <base>. Paper scale, no base job (your overrides come last and win):
-#   python -m synih.ablate pretrained_vs_finetuned --base ZERONVS.ckpt --only pretrained,finetuned \
+# the paper's recipe at CPU scale: a multi-task prior (one synthesizer trained on the five other
+# tasks' demonstrations, never on the target: collect them first with
+#   python train.py --multirun stage=collect task=can,square,stack,coffee,mug_cleanup)
+# used as it is, adapted to the target by LoRA (rank 16 on the small UNet) or by full fine-tuning,
+# next to the target-only model; every arm trains the same number of target steps. Add
+# nvs.train.num_demos=5 (10, 25, ...) to adapt on fewer target demonstrations. `base` is trained
+# first (stage=nvs with these overrides); its model directory replaces <base>. Paper scale, no
+# base job (your overrides come last and win):
+#   python -m synih.ablate pretrained_vs_finetuned --base ZERONVS.ckpt --only pretrained,lora \
 #     nvs=zeronvs profile=paper nvs.train.lora_rank=128 nvs.train.lora_alpha=256
 # A sweep definition read by `python -m synih.ablate pretrained_vs_finetuned`, not a config group.
-title: pretrained vs fine-tuned synthesizer
+title: multi-task prior vs target-only synthesizer
 views: [av_synih]
-base: [task=can]
+base: ["nvs.pretrain.tasks=[can,square,stack,coffee,mug_cleanup]", ++nvs.frozen=true]
 variants:
   target_only: []
   pretrained: [++nvs.base=<base>, ++nvs.frozen=true]
-  finetuned: [++nvs.base=<base>, ++nvs.train.finetune=lora, ++nvs.train.lora_rank=16, ++nvs.train.lora_alpha=32]
-grid: [pretrained, finetuned]
+  lora: [++nvs.base=<base>, nvs.train.finetune=lora]
+  full: [++nvs.base=<base>, nvs.train.finetune=full]
+grid: [pretrained, lora, full]

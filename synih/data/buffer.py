@@ -11,7 +11,8 @@ whole image array into RAM: sampling gathers rows from the memmap.
 Consumers:
 - :class:`PolicyWindows` (policy): ``obs_horizon`` observations and ``pred_horizon`` actions per
   sample, padded at episode edges like diffusion_policy's ``SequenceSampler``.
-- :meth:`DemoBuffer.nvs_frames` (NVS training): a ``TensorDictReplayBuffer`` of single frames.
+- :meth:`DemoBuffer.nvs_frames` (NVS training): a ``TensorDictReplayBuffer`` of single frames;
+  :class:`MultiTaskFrames` pools several tasks' frames for a multi-task prior.
 """
 
 from __future__ import annotations
@@ -204,10 +205,62 @@ class DemoBuffer:
             {s: TensorDict.from_dict(self.stats_dict[s]).apply(lambda x: x.float()) for s in STATS}, batch_size=[]
         )
 
-    def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None) -> TensorDictReplayBuffer:
-        """Replay buffer of single frames for NVS training: ``NVS_KEYS`` of the same frame, [B]."""
-        storage = TensorStorage(self.frames(split).select(*NVS_KEYS))
-        return TensorDictReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=batch_size, generator=generator)
+    def nvs_source(self, split: str = "train", num_episodes: int | None = None) -> TensorDict:
+        """``NVS_KEYS`` of every frame of ``split`` [N] (a memmap), or of its first ``num_episodes``
+        demonstrations only (read into memory; for studies of how many demonstrations it takes)."""
+        frames = self.frames(split).select(*NVS_KEYS)
+        if num_episodes is None:
+            return frames
+        bounds = self.episodes(split)
+        if not 1 <= int(num_episodes) <= len(bounds):
+            raise ValueError(f"{self.path}: num_episodes={num_episodes}, expected 1..{len(bounds)} "
+                             f"(the demonstrations of its {split!r} split)")
+        index = torch.cat([torch.arange(s, e) for s, e in bounds[: int(num_episodes)].tolist()])
+        return frames[index].apply(lambda x: x.as_subclass(torch.Tensor))
+
+    def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None,
+                   num_episodes: int | None = None) -> TensorDictReplayBuffer:
+        """Replay buffer of single frames for NVS training: ``NVS_KEYS`` of the same frame, [B]
+        (of the first ``num_episodes`` demonstrations only, if given)."""
+        return frame_replay(self.nvs_source(split, num_episodes), batch_size, generator)
+
+
+def frame_replay(frames: TensorDict, batch_size: int, generator=None) -> TensorDictReplayBuffer:
+    """Uniform random single-frame batches [B] of ``frames`` [N] (TorchRL storage and sampler)."""
+    return TensorDictReplayBuffer(storage=TensorStorage(frames), sampler=RandomSampler(), batch_size=batch_size,
+                                  generator=generator)
+
+
+class MultiTaskFrames:
+    """Several tasks' buffers as one source of NVS training frames: the training set of a
+    multi-task prior (ZeroNVS's recipe at small scale: one synthesizer trained on many scenes,
+    then adapted to each task). Frames of all tasks are pooled and sampled uniformly; the held-out
+    frames are spaced evenly over each task's split in turn. Offers what the NVS trainer reads
+    of a :class:`DemoBuffer`: ``path``, ``splits``, ``spaced_frames``, ``nvs_frames``."""
+
+    def __init__(self, buffers: dict[str, DemoBuffer]):
+        if not buffers:
+            raise ValueError("MultiTaskFrames: expected at least one task's buffer")
+        self.buffers = dict(buffers)
+        sizes = {task: tuple(b.frames(b.splits[0]).get(keys.AV_IMAGE).shape[-2:]) for task, b in self.buffers.items()}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"MultiTaskFrames: the tasks' images differ in size {sizes}; collect them at one env.image_size")
+        self.path = Path(" + ".join(str(b.path) for b in self.buffers.values()))
+        self.splits = tuple(s for s in schema.MASKS if all(s in b.splits for b in self.buffers.values()))
+
+    def spaced_frames(self, split: str = "valid", count: int | None = None) -> TensorDict:
+        """``count`` held-out frames (all if None), an equal share evenly spaced over each task's ``split``."""
+        share = None if count is None else -(-int(count) // len(self.buffers))
+        parts = [b.spaced_frames(split, share).select(*NVS_KEYS) for b in self.buffers.values()]
+        frames = torch.cat(parts)
+        return frames if count is None else frames[: int(count)]
+
+    def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None,
+                   num_episodes: int | None = None) -> TensorDictReplayBuffer:
+        """Replay buffer over the frames of every task's ``split`` (read into memory), each
+        limited to its first ``num_episodes`` demonstrations if given."""
+        parts = [b.nvs_source(split, num_episodes) for b in self.buffers.values()]
+        return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
 
     def policy_windows(self, split: str = "train", batch_size: int = 64, obs_horizon: int = 2,
                        pred_horizon: int = 16, action_horizon: int = 8, obs_keys=POLICY_OBS_KEYS,

@@ -28,7 +28,7 @@ import torch
 from tensordict import TensorDict
 from torchmetrics.functional.image import peak_signal_noise_ratio, structural_similarity_index_measure
 
-from synih.data.buffer import DemoBuffer
+from synih.data.buffer import DemoBuffer, MultiTaskFrames
 from synih.images import image_grid, write_png
 from synih.modules.lora import prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, nvs_batch, save_nvs
@@ -41,6 +41,8 @@ class NVSTrainerConfig:
 
     ``num_steps`` counts optimizer steps (each ``grad_accum`` micro-batches of ``batch_size``).
     ``time_budget_s``: stop early once this much training time (summed over resumes) is spent.
+    ``num_demos``: train on the first N training demonstrations only (per task for a multi-task
+    source; None: all), for curves of quality against the number of target demonstrations.
     ``amp``: "auto" = bfloat16 autocast on CUDA with bf16 and on CPUs with AMX, "bf16", "none".
     ``finetune``: "full" trains every NVS weight except the VAE (frozen, as in ZeroNVS) and a frozen
     image encoder; "lora" trains PEFT adapters on the UNet attention projections (+ cc_projection
@@ -63,6 +65,7 @@ class NVSTrainerConfig:
     amp: Literal["auto", "bf16", "none"] = "auto"
     device: str = "cpu"
     time_budget_s: float | None = None
+    num_demos: int | None = None
     checkpoint_every: int = 200
     keep_checkpoints: int = 2
     log_every: int = 20
@@ -96,6 +99,8 @@ class NVSTrainerConfig:
             raise ValueError(f"NVSTrainerConfig.amp={self.amp!r}: expected 'auto', 'bf16' or 'none'")
         if self.finetune not in ("full", "lora"):
             raise ValueError(f"NVSTrainerConfig.finetune={self.finetune!r}: expected 'full' or 'lora'")
+        if self.num_demos is not None and self.num_demos < 1:
+            raise ValueError(f"NVSTrainerConfig.num_demos={self.num_demos}: expected >= 1 or None (all)")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"NVSTrainerConfig.time_budget_s={self.time_budget_s}: expected > 0 or None")
 
@@ -257,7 +262,7 @@ class NVSTrainer(Trainer):
             with self.ema_weights() as m:
                 save_lora(self.run_dir / "lora", m.unet)
 
-    def fit(self, buffer: DemoBuffer) -> Path:
+    def fit(self, buffer: DemoBuffer | MultiTaskFrames) -> Path:
         """Train from ``self.step`` to ``num_steps`` (or the time budget); returns ``run_dir / "nvs"``."""
         cfg = self.cfg
         val_frames = None
@@ -267,7 +272,7 @@ class NVSTrainer(Trainer):
                                  f"(have {buffer.splits}); set val_every=0 to train without validation")
             val_frames = buffer.spaced_frames(cfg.val_split, cfg.val_frames)
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.step)
-        sampler = buffer.nvs_frames("train", batch_size=cfg.batch_size, generator=gen)
+        sampler = buffer.nvs_frames("train", batch_size=cfg.batch_size, generator=gen, num_episodes=cfg.num_demos)
         window, n, t0 = 0.0, 0, time.perf_counter()
         out_of_time = lambda: cfg.time_budget_s is not None and self.train_seconds >= cfg.time_budget_s  # noqa: E731
         while self.step < cfg.num_steps and not out_of_time():
@@ -295,7 +300,7 @@ class NVSTrainer(Trainer):
         return self.run_dir / "nvs"
 
 
-def train_nvs(buffer: DemoBuffer, nvs_config: NVSConfig | None, trainer_cfg: NVSTrainerConfig, run_dir,
+def train_nvs(buffer: DemoBuffer | MultiTaskFrames, nvs_config: NVSConfig | None, trainer_cfg: NVSTrainerConfig, run_dir,
               logger: Logger | None = None, base_dir=None) -> Path:
     """Train (or resume, or just return) an NVS model on ``buffer``; returns ``run_dir / "nvs"``.
 

@@ -127,6 +127,26 @@ def zeronvs_pose_encoding(rel_opengl, fovy, scale=0.7):
     return np.concatenate([flat, fov[..., None], np.sin(fov)[..., None], np.cos(fov)[..., None]], -1)
 
 
+def plucker_rays(T_a_b: torch.Tensor, fovy: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """Plücker coordinates of camera b's pixel rays in camera a's frame: [B, 6, H, W] float, the
+    unit direction d (3 channels) and the moment o x d (3 channels) of the ray through each pixel
+    centre, o being b's centre. ``T_a_b`` [B, 4, 4] in OpenCV axes (pose of b in a's frame);
+    ``fovy`` [B] radians of b's pinhole (square pixels, principal point at the centre). A dense,
+    per-pixel pose condition: unlike a global pose vector it tells each output pixel where it looks."""
+    h, w = (int(v) for v in hw)
+    T = torch.as_tensor(T_a_b)
+    f = 0.5 * h / torch.tan(0.5 * torch.as_tensor(fovy, dtype=T.dtype, device=T.device).reshape(-1))  # [B] pixels
+    ys = torch.arange(h, dtype=T.dtype, device=T.device) + 0.5 - 0.5 * h
+    xs = torch.arange(w, dtype=T.dtype, device=T.device) + 0.5 - 0.5 * w
+    grid = torch.stack([xs[None, :].expand(h, w), ys[:, None].expand(h, w), torch.ones(h, w, dtype=T.dtype,
+                                                                                       device=T.device)], -1)
+    rays_b = grid[None] / torch.stack([f, f, torch.ones_like(f)], -1)[:, None, None, :]  # [B, H, W, 3] (x/f, y/f, 1)
+    d = torch.einsum("bij,bhwj->bhwi", T[:, :3, :3], rays_b)
+    d = d / d.norm(dim=-1, keepdim=True)
+    o = T[:, None, None, :3, 3].expand_as(d)
+    return torch.cat([d, torch.cross(o, d, dim=-1)], -1).permute(0, 3, 1, 2).contiguous()
+
+
 def calibrate_world_to_av(T_w_gripper_t0, T_gripper_ih, T_av_ih_t0):
     """Agent-view camera pose in the robot's world (base) frame from one measured frame:
     T_W->AV = T_W->gripper(t0) @ T_gripper->IH @ inv(T_AV->IH(t0))."""

@@ -75,6 +75,27 @@ def test_zeronvs_encoding_matches_written_out_steps():
     np.testing.assert_allclose(G.zeronvs_pose_encoding(rel, fov, 1e-5), G.zeronvs_pose_encoding(rel, fov, 1e-2))
 
 
+def test_plucker_rays_are_the_target_cameras_pixel_rays_in_the_reference_frame():
+    """Each pixel's ray: unit direction through its centre (OpenCV: x right, y down, z forward),
+    rotated into the reference camera's frame, and moment o x d from the target's centre."""
+    R = torch.tensor(Rotation.from_euler("xyz", [0.3, -0.2, 0.5]).as_matrix(), dtype=torch.float64)
+    o = torch.tensor([0.1, -0.4, 0.7], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    T[1, :3, :3], T[1, :3, 3] = R, o
+    fovy = torch.tensor([math.radians(60.0)] * 2, dtype=torch.float64)
+    rays = G.plucker_rays(T, fovy, (4, 6))
+    assert rays.shape == (2, 6, 4, 6)
+    d, m = rays[:, :3], rays[:, 3:]
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2, 4, 6, dtype=torch.float64))
+    f = 0.5 * 4 / math.tan(math.radians(30.0))
+    # pixel (row 0, col 5): centre at (5.5 - 3, 0.5 - 2) from the principal point
+    ray = torch.tensor([2.5 / f, -1.5 / f, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(d[0, :, 0, 5], ray / ray.norm())
+    assert m[0].abs().max() == 0  # a ray through the origin has no moment
+    torch.testing.assert_close(d[1, :, 0, 5], R @ (ray / ray.norm()))
+    torch.testing.assert_close(m[1, :, 0, 5], torch.linalg.cross(o, R @ (ray / ray.norm())))
+
+
 def test_quaternion_matches_scipy():
     q = Rotation.random(4, random_state=4).as_quat()  # xyzw
     np.testing.assert_allclose(G.quat_xyzw_to_matrix(q), Rotation.from_quat(q).as_matrix(), atol=1e-12)

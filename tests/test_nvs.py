@@ -411,6 +411,34 @@ def test_pose_embedding_feeds_the_pose_to_the_time_embedding_and_cfg_zeroes_it()
             model.denoise(x, t, type(cond)(cond.token, cond.concat))
 
 
+def test_plucker_pose_map_enters_the_unet_as_rays_and_follows_the_condition():
+    """pose_map=plucker: 6 more UNet input channels holding the target camera's ray map; the
+    output depends on the pose through them; image_only, the unconditional branch and the
+    embedding dropout zero them; a condition without rays is refused."""
+    model = _tiny(pose_map="plucker").eval()
+    assert model.unet.config.in_channels == 2 * model.config.latent_shape[0] + 6
+    av, _, T, fovy = _batch(2)
+    _, _, T2, _ = _batch(2, seed=1)
+    x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
+    with torch.no_grad():
+        cond, cond2 = model.encode_condition(av, T, fovy), model.encode_condition(av, T2, fovy)
+        assert cond.rays.shape == (2, 6, 16, 16)
+        torch.testing.assert_close(cond.token, cond2.token)  # cc_projection ignores the pose at init
+        assert not torch.allclose(model.denoise(x, t, cond), model.denoise(x, t, cond2))
+        assert cond.unconditional().rays.abs().sum() == 0
+        dropped = model.encode_condition(av, T, fovy, drop_embedding=torch.tensor([True, False]))
+        assert dropped.rays[0].abs().sum() == 0 and torch.equal(dropped.rays[1], cond.rays[1])
+        with pytest.raises(ValueError, match="ray map"):
+            model.denoise(x, t, type(cond)(cond.token, cond.concat))
+        blind = _tiny(pose_map="plucker", condition="image_only").eval()
+        assert blind.encode_condition(av, T, fovy).rays.abs().sum() == 0
+    loss = model.training_loss(av, _batch(2)[1], T, fovy, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert model.unet.conv_in.weight.grad[:, -6:].abs().sum() > 0  # the ray channels are learned
+    with pytest.raises(ValueError, match="pose_map"):
+        NVSConfig(pose_map="rays")
+
+
 def test_guidance_one_equals_conditional_and_uncond_branch_is_zeroed():
     model = _tiny().eval()
     av, _, T, fovy = _batch()

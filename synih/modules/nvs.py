@@ -35,13 +35,15 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from synih import keys
-from synih.geometry import zeronvs_pose_encoding
+from synih.geometry import plucker_rays, zeronvs_pose_encoding
 from synih.modules.image_encoder import CLIPImageEncoder
 
 POSE_DIM = 19  # ZeroNVS "7dof_quantile_scale": 16 pose entries + fov, sin fov, cos fov
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 OBJECTIVES = ("diffusion", "regression")
 CONDITIONS = ("full", "pose_only", "image_only")
+POSE_MAPS = ("none", "plucker")
+RAY_CHANNELS = 6  # Plücker direction + moment
 REGRESSION_LOSSES = ("l1", "mse")
 SAMPLERS = {"ddim": DDIMScheduler, "dpm": DPMSolverMultistepScheduler}
 # OpenCV <-> OpenGL camera axes (x right; y down/up; z forward/backward).
@@ -85,6 +87,7 @@ class NVSConfig:
     # pose
     pose_scale: float = 0.7  # ZeroNVS's precomputed_scale at inference
     pose_embedding: bool = False  # also add a projection of the pose to the UNet's time embedding (every block)
+    pose_map: Literal["none", "plucker"] = "none"  # "plucker": the target camera's per-pixel rays as 6 input channels
     # what the model learns and from which inputs
     objective: Literal["diffusion", "regression"] = "diffusion"
     regression_loss: Literal["l1", "mse"] = "l1"
@@ -129,6 +132,8 @@ class NVSConfig:
             bad(f"regression_loss={self.regression_loss!r}, expected one of {REGRESSION_LOSSES}")
         if self.condition not in CONDITIONS:
             bad(f"condition={self.condition!r}, expected one of {CONDITIONS}")
+        if self.pose_map not in POSE_MAPS:
+            bad(f"pose_map={self.pose_map!r}, expected one of {POSE_MAPS}")
         if self.prediction_type not in PREDICTION_TYPES:
             bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
@@ -193,23 +198,25 @@ PRESETS: dict[str, dict] = {
 
 @dataclass
 class Condition:
-    """Conditioning of one batch: the cross-attention token [B, 1, D], c_concat [B, C, h, w] and,
-    with ``pose_embedding``, the pose encoding [B, 19] added to the time embedding."""
+    """Conditioning of one batch: the cross-attention token [B, 1, D], c_concat [B, C, h, w],
+    with ``pose_embedding`` the pose encoding [B, 19] added to the time embedding, and with
+    ``pose_map="plucker"`` the target camera's ray map [B, 6, h, w] (UNet input channels)."""
 
     token: torch.Tensor
     concat: torch.Tensor
     pose: torch.Tensor | None = None
+    rays: torch.Tensor | None = None
 
     def unconditional(self) -> "Condition":
-        """ZeroNVS's unconditional branch: token, c_concat (and pose) zeroed."""
-        pose = None if self.pose is None else torch.zeros_like(self.pose)
-        return Condition(torch.zeros_like(self.token), torch.zeros_like(self.concat), pose)
+        """ZeroNVS's unconditional branch: token, c_concat (and pose, rays) zeroed."""
+        zero = lambda x: None if x is None else torch.zeros_like(x)  # noqa: E731
+        return Condition(zero(self.token), zero(self.concat), zero(self.pose), zero(self.rays))
 
     @staticmethod
     def cat(a: "Condition", b: "Condition") -> "Condition":
         """Two conditions as one batch (the CFG pair)."""
-        pose = None if a.pose is None else torch.cat([a.pose, b.pose])
-        return Condition(torch.cat([a.token, b.token]), torch.cat([a.concat, b.concat]), pose)
+        both = lambda x, y: None if x is None else torch.cat([x, y])  # noqa: E731
+        return Condition(both(a.token, b.token), both(a.concat, b.concat), both(a.pose, b.pose), both(a.rays, b.rays))
 
 
 def _check_images(x: torch.Tensor, name: str) -> None:
@@ -288,7 +295,7 @@ class NVSModel(nn.Module):
         up = tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(config.unet_attention))
         self.unet = UNet2DConditionModel(
             sample_size=config.latent_shape[1],
-            in_channels=2 * c_lat,  # noisy latent + c_concat
+            in_channels=2 * c_lat + (RAY_CHANNELS if config.pose_map == "plucker" else 0),  # noisy latent + c_concat (+ rays)
             out_channels=c_lat,
             down_block_types=down,
             up_block_types=up,
@@ -384,11 +391,18 @@ class NVSModel(nn.Module):
         concat = self.encode_latent(x, "mode")
         if drop_concat is not None:
             concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
+        rays = None
+        if self.config.pose_map == "plucker":  # the pose as a map: dropped with the embedding, zero for image_only
+            rays = plucker_rays(T_av_ih.float(), fovy.float(), concat.shape[-2:]).to(concat.dtype)
+            if self.config.condition == "image_only":
+                rays = torch.zeros_like(rays)
+            if drop_embedding is not None:
+                rays = torch.where(drop_embedding[:, None, None, None], torch.zeros_like(rays), rays)
         if not self.config.pose_embedding:
-            return Condition(token, concat)
+            return Condition(token, concat, rays=rays)
         if drop_embedding is not None:  # the time-embedding pose is part of the dropped embedding
             pose = torch.where(drop_embedding[:, None], torch.zeros_like(pose), pose)
-        return Condition(token, concat, pose)
+        return Condition(token, concat, pose, rays)
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         """One UNet call on cat(x_t, c_concat): the raw prediction (eps / v / x0 per config)."""
@@ -400,7 +414,11 @@ class NVSModel(nn.Module):
         if self.config.pose_embedding and cond.pose is None:
             raise ValueError("denoise: this model adds the pose to its time embedding (pose_embedding) but the "
                              "Condition has no pose; build it with encode_condition")
-        return self.unet(torch.cat([x_t, cond.concat], dim=1), t, encoder_hidden_states=cond.token,
+        if (self.config.pose_map == "plucker") != (cond.rays is not None):
+            raise ValueError(f"denoise: the model's pose_map is {self.config.pose_map!r} but the Condition "
+                             f"{'has no' if cond.rays is None else 'has a'} ray map; build it with encode_condition")
+        inputs = [x_t, cond.concat] + ([] if cond.rays is None else [cond.rays])
+        return self.unet(torch.cat(inputs, dim=1), t, encoder_hidden_states=cond.token,
                          class_labels=cond.pose if self.config.pose_embedding else None).sample
 
     def regress(self, cond: Condition) -> torch.Tensor:

@@ -226,6 +226,11 @@ def run_stage(stage: str, ref: Path, root: Path, kills: int, rng) -> dict:
     # models the kills see; the first run also trains the AV-only policy of the two-stage
     # protocol), and a second uninterrupted run times the evaluation alone.
     refs = [(root, f"{stage}-ref"), (root, f"{stage}-ref2")] if stage == "eval" else [(ref, f"{stage}-ref")]
+    if stage == "deploy":  # deployment reads the test root's models: trained there first when no stage before built them
+        refs = [(root, f"{stage}-ref")]
+        if not list((root / "artifacts").glob("policy/*/DONE")):
+            if Run(train_cmd("eval", root, "deploy-models")).wait() != 0:
+                raise RuntimeError("deploy: training the models it deploys failed")
     for where, name in refs:
         t0 = time.monotonic()
         reference = Run(cmd(where, name))

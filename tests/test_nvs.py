@@ -432,6 +432,8 @@ def test_plucker_pose_map_enters_the_unet_as_rays_and_follows_the_condition():
             model.denoise(x, t, type(cond)(cond.token, cond.concat))
         blind = _tiny(pose_map="plucker", condition="image_only").eval()
         assert blind.encode_condition(av, T, fovy).rays.abs().sum() == 0
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):  # as the trainers run it
+        torch.testing.assert_close(model.encode_condition(av, T, fovy).rays.float(), cond.rays, atol=2e-2, rtol=1e-2)
     loss = model.training_loss(av, _batch(2)[1], T, fovy, generator=torch.Generator().manual_seed(0))
     loss.backward()
     assert model.unet.conv_in.weight.grad[:, -6:].abs().sum() > 0  # the ray channels are learned

@@ -393,7 +393,8 @@ class NVSModel(nn.Module):
             concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
         rays = None
         if self.config.pose_map == "plucker":  # the pose as a map: dropped with the embedding, zero for image_only
-            rays = plucker_rays(T_av_ih.float(), fovy.float(), concat.shape[-2:]).to(concat.dtype)
+            with torch.autocast(T_av_ih.device.type, enabled=False):  # geometry in fp32 under bf16 autocast
+                rays = plucker_rays(T_av_ih.float(), fovy.float(), concat.shape[-2:]).to(concat.dtype)
             if self.config.condition == "image_only":
                 rays = torch.zeros_like(rays)
             if drop_embedding is not None:

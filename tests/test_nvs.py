@@ -393,10 +393,15 @@ def test_condition_ablations_remove_exactly_one_input(condition):
     assert not torch.allclose(differs.token, base.token)
 
 
-def test_pose_embedding_feeds_the_pose_to_the_time_embedding_and_cfg_zeroes_it():
-    """pose_embedding: the pose changes the UNet output even through a zero-init cc_projection;
-    the unconditional branch zeroes it with the token and c_concat."""
-    model = _tiny(pose_embedding=True).eval()
+@pytest.mark.parametrize("setting,field,refused", [({"pose_embedding": True}, "pose", "pose_embedding"),
+                                                   ({"pose_map": "plucker"}, "rays", "ray map")],
+                         ids=["time_embedding", "plucker_map"])
+def test_extra_pose_inputs_reach_the_unet_and_guidance_and_dropout_zero_them(setting, field, refused):
+    """pose_embedding (the pose in every block's time embedding) and pose_map=plucker (the in-hand
+    camera's rays as input channels): the pose changes the UNet output even through a zero-init
+    cc_projection; the unconditional branch and the embedding dropout zero it; a condition
+    without it is refused."""
+    model = _tiny(**setting).eval()
     av, _, T, fovy = _batch(2)
     _, _, T2, _ = _batch(2, seed=1)
     x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
@@ -404,38 +409,25 @@ def test_pose_embedding_feeds_the_pose_to_the_time_embedding_and_cfg_zeroes_it()
         cond, cond2 = model.encode_condition(av, T, fovy), model.encode_condition(av, T2, fovy)
         torch.testing.assert_close(cond.token, cond2.token)  # cc_projection ignores the pose at init
         assert not torch.allclose(model.denoise(x, t, cond), model.denoise(x, t, cond2))
-        assert cond.unconditional().pose.abs().sum() == 0
-        dropped = model.encode_condition(av, T, fovy, drop_embedding=torch.tensor([True, False]))
-        assert dropped.pose[0].abs().sum() == 0 and torch.equal(dropped.pose[1], cond.pose[1])
-        with pytest.raises(ValueError, match="pose_embedding"):
+        assert getattr(cond.unconditional(), field).abs().sum() == 0
+        dropped = getattr(model.encode_condition(av, T, fovy, drop_embedding=torch.tensor([True, False])), field)
+        assert dropped[0].abs().sum() == 0 and torch.equal(dropped[1], getattr(cond, field)[1])
+        with pytest.raises(ValueError, match=refused):
             model.denoise(x, t, type(cond)(cond.token, cond.concat))
 
 
-def test_plucker_pose_map_enters_the_unet_as_rays_and_follows_the_condition():
-    """pose_map=plucker: 6 more UNet input channels holding the target camera's ray map; the
-    output depends on the pose through them; image_only, the unconditional branch and the
-    embedding dropout zero them; a condition without rays is refused."""
+def test_plucker_map_is_six_learned_input_channels_absent_for_image_only():
     model = _tiny(pose_map="plucker").eval()
     assert model.unet.config.in_channels == 2 * model.config.latent_shape[0] + 6
-    av, _, T, fovy = _batch(2)
-    _, _, T2, _ = _batch(2, seed=1)
-    x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
+    av, ih, T, fovy = _batch(2)
     with torch.no_grad():
-        cond, cond2 = model.encode_condition(av, T, fovy), model.encode_condition(av, T2, fovy)
-        assert cond.rays.shape == (2, 6, 16, 16)
-        torch.testing.assert_close(cond.token, cond2.token)  # cc_projection ignores the pose at init
-        assert not torch.allclose(model.denoise(x, t, cond), model.denoise(x, t, cond2))
-        assert cond.unconditional().rays.abs().sum() == 0
-        dropped = model.encode_condition(av, T, fovy, drop_embedding=torch.tensor([True, False]))
-        assert dropped.rays[0].abs().sum() == 0 and torch.equal(dropped.rays[1], cond.rays[1])
-        with pytest.raises(ValueError, match="ray map"):
-            model.denoise(x, t, type(cond)(cond.token, cond.concat))
+        rays = model.encode_condition(av, T, fovy).rays
+        assert rays.shape == (2, 6, 16, 16)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # as the trainers run it
+            torch.testing.assert_close(model.encode_condition(av, T, fovy).rays.float(), rays, atol=2e-2, rtol=1e-2)
         blind = _tiny(pose_map="plucker", condition="image_only").eval()
         assert blind.encode_condition(av, T, fovy).rays.abs().sum() == 0
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):  # as the trainers run it
-        torch.testing.assert_close(model.encode_condition(av, T, fovy).rays.float(), cond.rays, atol=2e-2, rtol=1e-2)
-    loss = model.training_loss(av, _batch(2)[1], T, fovy, generator=torch.Generator().manual_seed(0))
-    loss.backward()
+    model.training_loss(av, ih, T, fovy, generator=torch.Generator().manual_seed(0)).backward()
     assert model.unet.conv_in.weight.grad[:, -6:].abs().sum() > 0  # the ray channels are learned
     with pytest.raises(ValueError, match="pose_map"):
         NVSConfig(pose_map="rays")

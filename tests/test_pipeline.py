@@ -188,6 +188,8 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
     assert "[nvs] trained the small prior on can" in lora and "[nvs] trained small on lift" in lora
     full = _train(data, *prior, "nvs.train.num_demos=1", f"hydra.run.dir={tmp_path / 'full'}")
     assert "[nvs] reusing the prior" in full and "[nvs] trained small on lift" in full
+    as_is = _train(data, *prior, "++nvs.frozen=true", f"hydra.run.dir={tmp_path / 'as_is'}")
+    assert "[nvs] reusing the prior" in as_is and "trained" not in as_is
 
     root = tmp_path / "data" / "artifacts"
     (prior_entry,) = [p.parent for p in root.glob("nvs_prior/*/spec.json")]

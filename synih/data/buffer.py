@@ -245,7 +245,7 @@ class MultiTaskFrames:
         sizes = {task: tuple(b.frames(b.splits[0]).get(keys.AV_IMAGE).shape[-2:]) for task, b in self.buffers.items()}
         if len(set(sizes.values())) > 1:
             raise ValueError(f"MultiTaskFrames: the tasks' images differ in size {sizes}; collect them at one env.image_size")
-        self.path = Path(" + ".join(str(b.path) for b in self.buffers.values()))
+        self.path = " + ".join(str(b.path) for b in self.buffers.values())  # names the source in messages
         self.splits = tuple(s for s in schema.MASKS if all(s in b.splits for b in self.buffers.values()))
 
     def spaced_frames(self, split: str = "valid", count: int | None = None) -> TensorDict:

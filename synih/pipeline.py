@@ -626,6 +626,40 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
             "num_steps": m["num_steps"]}
 
 
+def nvs_adaptation(cfg: DictConfig) -> str:
+    """How the run's synthesizer came to be: "scratch", "prior as is", "prior + lora|full" or
+    "base + lora|full" (``nvs.base`` / ``nvs.checkpoint``)."""
+    finetune = (cfg.nvs.get("train") or {}).get("finetune", "full")
+    if pretrain_tasks(cfg):
+        return "prior as is" if cfg.nvs.get("frozen") else f"prior + {finetune}"
+    if cfg.nvs.get("base") or cfg.nvs.get("checkpoint"):
+        return "base as is" if cfg.nvs.get("frozen") else f"base + {finetune}"
+    return "scratch"
+
+
+def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
+    """``stage=nvs``'s record: the synthesizer's held-out metrics (``nvs_offline_metrics``) with
+    what made it (task, prior tasks, adaptation, target demonstrations, steps), in
+    ``nvs_metrics.json`` of the run directory; ``python -m synih.report`` tables and plots a
+    folder of them (quality against the number of target demonstrations, per adaptation)."""
+    from synih.files import write_json
+
+    metrics = nvs_offline_metrics(cfg, nvs_dir)
+    available = len(_buffer(cfg)[0].episodes("train"))
+    record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,
+              "prior_tasks": pretrain_tasks(cfg), "adaptation": nvs_adaptation(cfg),
+              "num_demos": cfg.nvs.train.get("num_demos"), "train_demos": int(cfg.nvs.train.get("num_demos") or available),
+              "train_steps": int(cfg.nvs.train.num_steps),
+              "model": str(nvs_dir), **metrics}
+    path = run_dir() / "nvs_metrics.json"
+    write_json(path, record)
+    base = metrics["baselines"]["mean_train_ih"]
+    print(f"[nvs] held out ({metrics['frames']} frames): {metrics['psnr']:.2f} dB / SSIM {metrics['ssim']:.3f}, "
+          f"varying pixels {metrics['psnr_mask']:.2f} dB (mean image {base['psnr']:.2f} / {base['psnr_mask']:.2f} dB) "
+          f"-> {path}")
+    return path
+
+
 # --------------------------------------------------------------------------------- calibration noise
 def pose_noise(cfg: DictConfig) -> dict:
     """``eval.pose_noise`` as plain numbers {rot_deg, trans_mm, seed} (zeros when absent)."""
@@ -788,7 +822,7 @@ def run(cfg: DictConfig) -> None:
     if stage == "collect":
         stage_collect(cfg)
     elif stage == "nvs":
-        stage_nvs(cfg)
+        report_nvs(cfg, stage_nvs(cfg))
     elif stage == "distill":
         stage_distill(cfg)
     elif stage == "policy":

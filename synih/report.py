@@ -3,13 +3,14 @@
     python -m synih.report multirun/2026-12-13/12-00-00     # -> results.md, results.csv, results.png
     python -m synih.report results/cpu                      # the committed <task>/<views>.json files
     python -m synih.report results/curves                   # learning curves (stage=curve) -> curves.md, curves.png
+    python -m synih.report multirun/<stage=nvs sweep>       # synthesizers' held-out metrics -> nvs_metrics.md, .png
 
 Rows are tasks, columns the view configs (AV, AV+GT-IH, AV+Syn-IH; for AV+Syn-IH also the
 paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats; trials that
 errored (a crashed eval worker) are left out of the rate and counted in the cell as ``(N err)``.
 The ablation sweeps' tables, CSVs and charts (``python -m synih.ablate``) are written here too,
-from the rows the sweep collects, and the learning curves of ``stage=curve``: every table and
-chart of synih comes from this module.
+from the rows the sweep collects, the learning curves of ``stage=curve`` and the synthesizer
+records of ``stage=nvs``: every table and chart of synih comes from this module.
 """
 
 from __future__ import annotations
@@ -256,6 +257,65 @@ def curve_plot(curves: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+def load_nvs_metrics(root: str | Path) -> list[dict]:
+    """Every ``nvs_metrics.json`` of a ``stage=nvs`` run below ``root``."""
+    out = []
+    for p in sorted(Path(root).rglob("nvs_metrics.json")):
+        try:
+            r = json.loads(p.read_text())
+        except json.JSONDecodeError:
+            continue
+        if isinstance(r, dict) and r.get("kind") == "nvs_metrics":
+            out.append(r)
+    return out
+
+
+def _nvs_arm(r: dict) -> str:
+    prior = f" ({'+'.join(r['prior_tasks'])})" if r.get("prior_tasks") else ""
+    return f"{r['adaptation']}{prior}"
+
+
+def nvs_metrics_table(rows: list[dict]) -> str:
+    """Markdown: one row per synthesizer (task, adaptation, target demonstrations), held-out
+    PSNR / SSIM on the whole frame and on the varying pixels, beside the mean-image baseline."""
+    lines = ["| task | synthesizer | target demos | steps | PSNR dB | SSIM | PSNR varying dB | mean image dB |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["task"], _nvs_arm(r), r["train_demos"])):
+        base = r["baselines"]["mean_train_ih"]
+        lines.append(f"| {r['task']} | {_nvs_arm(r)} | {r['train_demos']} | {r['train_steps']} | "
+                     f"{r['psnr']:.2f} | {r['ssim']:.3f} | {r['psnr_mask']:.2f} | {base['psnr']:.2f} |")
+    frames = sorted({r["frames"] for r in rows})
+    lines += ["", f"held out: {', '.join(map(str, frames))} validation frames of the target task"]
+    return "\n".join(lines)
+
+
+def nvs_demos_plot(rows: list[dict], path: Path) -> None:
+    """Held-out PSNR (whole frame, varying pixels) against the number of target demonstrations
+    trained on, one line per (task, synthesizer)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullLocator, ScalarFormatter
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.5, 3.4), sharex=True)
+    for task, arm in sorted({(r["task"], _nvs_arm(r)) for r in rows}):
+        pts = sorted((r for r in rows if (r["task"], _nvs_arm(r)) == (task, arm)), key=lambda r: r["train_demos"])
+        for ax, k in zip(axes, ("psnr", "psnr_mask")):
+            ax.plot([r["train_demos"] for r in pts], [r[k] for r in pts], marker="o", label=f"{task}: {arm}")
+    for ax, title in zip(axes, ("whole frame", "varying pixels")):
+        ax.set_xscale("log")
+        ax.set_xticks(sorted({r["train_demos"] for r in rows}))
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.set_xlabel("target demonstrations")
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("held-out PSNR (dB)")
+    axes[1].legend(fontsize=7)
+    save_figure(fig, path)
+
+
 def save_figure(fig, path: Path) -> None:
     """Save a matplotlib figure as PNG atomically (tmp file + rename) and close it."""
     import matplotlib.pyplot as plt
@@ -388,6 +448,13 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="output directory (default: root)")
     args = ap.parse_args(argv)
     out = Path(args.out or args.root)
+    synthesizers = load_nvs_metrics(args.root)
+    if synthesizers:
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(out / "nvs_metrics.md", nvs_metrics_table(synthesizers) + "\n")
+        nvs_demos_plot(synthesizers, out / "nvs_metrics.png")
+        print(nvs_metrics_table(synthesizers))
+        print(f"wrote {out / 'nvs_metrics.md'}, {out / 'nvs_metrics.png'}")
     curves = load_curves(args.root)
     if curves:
         out.mkdir(parents=True, exist_ok=True)
@@ -398,7 +465,7 @@ def main(argv=None) -> None:
     try:
         results = load_results(args.root)
     except FileNotFoundError:
-        if curves:  # a folder of learning curves only
+        if curves or synthesizers:  # a folder of learning curves or synthesizer records only
             return
         raise
     for problem in check_consistency(results):

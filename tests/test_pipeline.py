@@ -174,7 +174,8 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
 def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
     """`nvs.pretrain.tasks`: a synthesizer trained on other tasks' demonstrations (its own cached
     artifact), then adapted to the target task by LoRA or full fine-tuning; a second adaptation
-    reuses the prior; a missing prior task is a one-line error before any work."""
+    reuses the prior; each stage=nvs run records its held-out metrics, which the report tables;
+    a missing prior task is a one-line error before any work."""
     import torch
 
     from synih.artifacts import find
@@ -201,6 +202,18 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
     for target in targets:
         tuned = load_nvs(target / "nvs").state_dict()
         assert tuned.keys() == base.keys() and any(not torch.equal(tuned[k], base[k]) for k in base)
+
+    records = {name: json.loads((tmp_path / name / "nvs_metrics.json").read_text()) for name in ("lora", "full", "as_is")}
+    assert [records[n]["adaptation"] for n in ("lora", "full", "as_is")] == ["prior + lora", "prior + full", "prior as is"]
+    assert records["full"]["num_demos"] == 1 and records["lora"]["num_demos"] is None and records["lora"]["train_demos"] == 2
+    assert all(r["prior_tasks"] == ["can"] and r["task"] == "lift" and r["psnr"] > 0 for r in records.values())
+    assert "[nvs] held out" in as_is
+    report = subprocess.run([sys.executable, "-m", "synih.report", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True, timeout=300)
+    assert report.returncode == 0, report.stderr[-2000:]
+    table = (tmp_path / "nvs_metrics.md").read_text()
+    assert "| lift | prior + full (can) | 1 |" in table and "| lift | prior as is (can) | 2 |" in table  # 2 training demos
+    assert (tmp_path / "nvs_metrics.png").stat().st_size > 0
 
     missing = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", data, "stage=nvs",
                               "nvs.pretrain.tasks=[stack]", f"hydra.run.dir={tmp_path / 'missing'}"],

@@ -738,11 +738,15 @@ def check_config(cfg: DictConfig) -> None:
     policy_configs(cfg)
     if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
         nvs_configs(cfg)
+        has_base = bool(pretrain_tasks(cfg) or cfg.nvs.get("base") or cfg.nvs.get("checkpoint"))
+        if cfg.nvs.train.get("finetune") == "lora" and not has_base and not cfg.nvs.get("frozen"):
+            raise ValueError("config nvs.train.finetune=lora adapts a base synthesizer; give nvs.pretrain.tasks, "
+                             "nvs.base or nvs.checkpoint (or finetune=full to train from scratch)")
+        _setting(cfg, "nvs.pretrain.num_steps", int, 1, none_ok=True)
         if pretrain_tasks(cfg):
             if cfg.nvs.get("base") or cfg.nvs.get("checkpoint"):
                 raise ValueError("config nvs.pretrain.tasks and nvs.base/nvs.checkpoint both name the base synthesizer; "
                                  "give one")
-            _setting(cfg, "nvs.pretrain.num_steps", int, 1, none_ok=True)
             for task in pretrain_tasks(cfg):
                 prior_demos(cfg, task)
         sampler = cfg.nvs.get("sampler") or {}

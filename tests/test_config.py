@@ -68,6 +68,10 @@ BAD_SETTINGS = [  # override -> the one line that names it
     ("+policy.train.nmu_steps=3", "config policy.train: unknown key(s) ['nmu_steps']"),
     ("+nvs.train.budget=3", "config nvs.train: unknown key(s) ['budget']"),
     ("stage=bogus", "stage='bogus': expected one of collect, nvs, distill, policy, eval, curve, all"),
+    ("nvs.train.finetune=lora", "config nvs.train.finetune=lora adapts a base synthesizer; give nvs.pretrain.tasks"),
+    ("nvs.train.num_demos=0", "NVSTrainerConfig.num_demos=0: expected >= 1 or None (all)"),
+    ("++nvs.model.pose_map=rays", "NVSConfig 'small': pose_map='rays', expected one of ('none', 'plucker')"),
+    ("nvs.pretrain.num_steps=0", "config nvs.pretrain.num_steps=0: expected an integer >= 1 (or null)"),
 ]
 
 

@@ -224,6 +224,13 @@ class DemoBuffer:
         (of the first ``num_episodes`` demonstrations only, if given)."""
         return frame_replay(self.nvs_source(split, num_episodes), batch_size, generator)
 
+    def policy_windows(self, split: str = "train", batch_size: int = 64, obs_horizon: int = 2,
+                       pred_horizon: int = 16, action_horizon: int = 8, obs_keys=POLICY_OBS_KEYS,
+                       generator=None, swap: "ImageSwap | None" = None) -> "PolicyWindows":
+        """Window sampler for the policy (see :class:`PolicyWindows`)."""
+        sampler = WindowSampler(self.episodes(split), obs_horizon, pred_horizon, action_horizon)
+        return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator, swap)
+
 
 def frame_replay(frames: TensorDict, batch_size: int, generator=None) -> TensorDictReplayBuffer:
     """Uniform random single-frame batches [B] of ``frames`` [N] (TorchRL storage and sampler)."""
@@ -261,13 +268,6 @@ class MultiTaskFrames:
         limited to its first ``num_episodes`` demonstrations if given."""
         parts = [b.nvs_source(split, num_episodes) for b in self.buffers.values()]
         return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
-
-    def policy_windows(self, split: str = "train", batch_size: int = 64, obs_horizon: int = 2,
-                       pred_horizon: int = 16, action_horizon: int = 8, obs_keys=POLICY_OBS_KEYS,
-                       generator=None, swap: "ImageSwap | None" = None) -> "PolicyWindows":
-        """Window sampler for the policy (see :class:`PolicyWindows`)."""
-        sampler = WindowSampler(self.episodes(split), obs_horizon, pred_horizon, action_horizon)
-        return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator, swap)
 
 
 class WindowSampler(Sampler):

@@ -645,7 +645,7 @@ def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
     from synih.files import write_json
 
     metrics = nvs_offline_metrics(cfg, nvs_dir)
-    available = len(_buffer(cfg)[0].episodes("train"))
+    available = 0 if cfg.nvs.get("frozen") else len(_buffer(cfg)[0].episodes("train"))  # a frozen base saw none
     record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,
               "prior_tasks": pretrain_tasks(cfg), "adaptation": nvs_adaptation(cfg),
               "num_demos": cfg.nvs.train.get("num_demos"), "train_demos": int(cfg.nvs.train.get("num_demos") or available),

@@ -291,7 +291,8 @@ def nvs_metrics_table(rows: list[dict]) -> str:
 
 def nvs_demos_plot(rows: list[dict], path: Path) -> None:
     """Held-out PSNR (whole frame, varying pixels) against the number of target demonstrations
-    trained on, one line per (task, synthesizer)."""
+    trained on, one line per (task, synthesizer); one that saw none (a base used as it is) is a
+    dashed level."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -302,10 +303,13 @@ def nvs_demos_plot(rows: list[dict], path: Path) -> None:
     for task, arm in sorted({(r["task"], _nvs_arm(r)) for r in rows}):
         pts = sorted((r for r in rows if (r["task"], _nvs_arm(r)) == (task, arm)), key=lambda r: r["train_demos"])
         for ax, k in zip(axes, ("psnr", "psnr_mask")):
-            ax.plot([r["train_demos"] for r in pts], [r[k] for r in pts], marker="o", label=f"{task}: {arm}")
+            if all(r["train_demos"] == 0 for r in pts):
+                ax.axhline(pts[0][k], linestyle="--", color="grey", label=f"{task}: {arm}")
+            else:
+                ax.plot([r["train_demos"] for r in pts], [r[k] for r in pts], marker="o", label=f"{task}: {arm}")
     for ax, title in zip(axes, ("whole frame", "varying pixels")):
         ax.set_xscale("log")
-        ax.set_xticks(sorted({r["train_demos"] for r in rows}))
+        ax.set_xticks(sorted({r["train_demos"] for r in rows if r["train_demos"]}))
         ax.xaxis.set_major_formatter(ScalarFormatter())
         ax.xaxis.set_minor_locator(NullLocator())
         ax.set_xlabel("target demonstrations")

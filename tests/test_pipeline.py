@@ -212,7 +212,7 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
                             text=True, timeout=300)
     assert report.returncode == 0, report.stderr[-2000:]
     table = (tmp_path / "nvs_metrics.md").read_text()
-    assert "| lift | prior + full (can) | 1 |" in table and "| lift | prior as is (can) | 2 |" in table  # 2 training demos
+    assert "| lift | prior + full (can) | 1 |" in table and "| lift | prior as is (can) | 0 |" in table  # no target demos
     assert (tmp_path / "nvs_metrics.png").stat().st_size > 0
 
     missing = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", data, "stage=nvs",

@@ -4,5 +4,5 @@ env_name: Stack
 pred_horizon: 32
 cpu:
   num_demos: 100      # expert episodes: 60-111 steps (median 83)
-  policy_steps: 4000  # twice Lift's: grasp one cube, place it on a second one
+  policy_steps: 9000  # AV+GT-IH at 3000 / 6000 / 9000 / 12000 steps: 0.57 / 0.63 / 0.72 / 0.73 (results/curves/cpu/stack)
   max_steps: 170      # 1.5x the longest expert episode

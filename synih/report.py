@@ -207,18 +207,23 @@ def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, s
     save_figure(fig, path)
 
 
-def load_curves(root: str | Path) -> list[dict]:
-    """Every learning curve below ``root`` (``curve.json`` of ``stage=curve`` runs, or the
-    committed ``curves/<profile>/<task>/<views>.json``): objects with ``kind: learning_curve``."""
+def load_records(root: str | Path, kind: str, pattern: str = "*.json") -> list[dict]:
+    """Every JSON object below ``root`` (files matching ``pattern``) whose ``kind`` is ``kind``."""
     out = []
-    for p in sorted(Path(root).rglob("*.json")):
+    for p in sorted(Path(root).rglob(pattern)):
         try:
-            c = json.loads(p.read_text())
+            r = json.loads(p.read_text())
         except json.JSONDecodeError:
             continue
-        if isinstance(c, dict) and c.get("kind") == "learning_curve":
-            out.append(c)
+        if isinstance(r, dict) and r.get("kind") == kind:
+            out.append(r)
     return out
+
+
+def load_curves(root: str | Path) -> list[dict]:
+    """Every learning curve below ``root`` (``curve.json`` of ``stage=curve`` runs, or the
+    committed ``curves/<profile>/<task>/<views>.json``)."""
+    return load_records(root, "learning_curve")
 
 
 def curve_table(curves: list[dict]) -> str:
@@ -259,15 +264,7 @@ def curve_plot(curves: list[dict], path: Path) -> None:
 
 def load_nvs_metrics(root: str | Path) -> list[dict]:
     """Every ``nvs_metrics.json`` of a ``stage=nvs`` run below ``root``."""
-    out = []
-    for p in sorted(Path(root).rglob("nvs_metrics.json")):
-        try:
-            r = json.loads(p.read_text())
-        except json.JSONDecodeError:
-            continue
-        if isinstance(r, dict) and r.get("kind") == "nvs_metrics":
-            out.append(r)
-    return out
+    return load_records(root, "nvs_metrics", "nvs_metrics.json")
 
 
 def _nvs_arm(r: dict) -> str:
@@ -452,20 +449,15 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default=None, help="output directory (default: root)")
     args = ap.parse_args(argv)
     out = Path(args.out or args.root)
-    synthesizers = load_nvs_metrics(args.root)
-    if synthesizers:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "nvs_metrics.md", nvs_metrics_table(synthesizers) + "\n")
-        nvs_demos_plot(synthesizers, out / "nvs_metrics.png")
-        print(nvs_metrics_table(synthesizers))
-        print(f"wrote {out / 'nvs_metrics.md'}, {out / 'nvs_metrics.png'}")
-    curves = load_curves(args.root)
-    if curves:
-        out.mkdir(parents=True, exist_ok=True)
-        write_text(out / "curves.md", curve_table(curves) + "\n")
-        curve_plot(curves, out / "curves.png")
-        print(curve_table(curves))
-        print(f"wrote {out / 'curves.md'}, {out / 'curves.png'}")
+    synthesizers, curves = load_nvs_metrics(args.root), load_curves(args.root)
+    for records, name, table_fn, plot_fn in ((synthesizers, "nvs_metrics", nvs_metrics_table, nvs_demos_plot),
+                                             (curves, "curves", curve_table, curve_plot)):
+        if records:
+            out.mkdir(parents=True, exist_ok=True)
+            write_text(out / f"{name}.md", table_fn(records) + "\n")
+            plot_fn(records, out / f"{name}.png")
+            print(table_fn(records))
+            print(f"wrote {out / f'{name}.md'}, {out / f'{name}.png'}")
     try:
         results = load_results(args.root)
     except FileNotFoundError:

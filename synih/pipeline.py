@@ -607,7 +607,7 @@ def stage_curve(cfg: DictConfig) -> Path:
     return path
 
 
-def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
+def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     """Held-out PSNR / SSIM of the synthesizer in ``nvs_dir`` (``synthesizer_dir(cfg)``: the
     student when the sampler names it) on the whole frame and the pixels that vary across the
     dataset, and of its two baselines (agent view resized, mean training in-hand image)."""
@@ -615,7 +615,7 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path) -> dict:
     from synih.nvs_eval import evaluate_nvs
     from synih.transforms import synthesis_kwargs
 
-    buffer, _ = _buffer(cfg)
+    buffer = buffer if buffer is not None else _buffer(cfg)[0]
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
@@ -644,8 +644,9 @@ def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
     folder of them (quality against the number of target demonstrations, per adaptation)."""
     from synih.files import write_json
 
-    metrics = nvs_offline_metrics(cfg, nvs_dir)
-    available = 0 if cfg.nvs.get("frozen") else len(_buffer(cfg)[0].episodes("train"))  # a frozen base saw none
+    buffer = _buffer(cfg)[0]
+    metrics = nvs_offline_metrics(cfg, nvs_dir, buffer)
+    available = 0 if cfg.nvs.get("frozen") else len(buffer.episodes("train"))  # a frozen base saw none
     record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,
               "prior_tasks": pretrain_tasks(cfg), "adaptation": nvs_adaptation(cfg),
               "num_demos": cfg.nvs.train.get("num_demos"), "train_demos": int(cfg.nvs.train.get("num_demos") or available),

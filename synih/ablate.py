@@ -314,7 +314,7 @@ def result_rows(jobs: list[Job], root: Path) -> list[dict]:
             "success_mean": r["success_rate_mean"], "success_std": r["success_rate_std"],
             "two_stage_mean": two.get("success_rate_mean"), "two_stage_std": two.get("success_rate_std"),
             "psnr": nvs.get("psnr"), "ssim": nvs.get("ssim"), "ms_per_frame": nvs.get("ms_per_frame"),
-            "psnr_mask": nvs.get("psnr_mask"),
+            "psnr_mask": nvs.get("psnr_mask"), "psnr_hidden": (nvs.get("gripper_hidden") or {}).get("psnr"),
             "mean_ih_psnr": (nvs.get("baselines") or {}).get("mean_train_ih", {}).get("psnr"),
             "mean_ih_psnr_mask": (nvs.get("baselines") or {}).get("mean_train_ih", {}).get("psnr_mask"),
             "rot_deg": noise.get("rot_deg"), "trans_mm": noise.get("trans_mm"),

@@ -147,6 +147,22 @@ def plucker_rays(T_a_b: torch.Tensor, fovy: torch.Tensor, hw: tuple[int, int]) -
     return torch.cat([d, torch.cross(o, d, dim=-1)], -1).permute(0, 3, 1, 2).contiguous()
 
 
+def project_point(T_a_b: torch.Tensor, fovy: torch.Tensor, hw: tuple[int, int],
+                  point_b=(0.0, 0.0, 0.0)) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where ``point_b`` (metres, in camera b's frame; default b's centre) appears in camera a's
+    image: pixel (x, y) [B, 2] float (x right, y down, (0, 0) the top-left corner) and whether it
+    lies in front of a [B] bool. ``T_a_b`` [B, 4, 4] in OpenCV axes (pose of b in a's frame),
+    ``fovy`` [B] or [B, 1] radians of a's pinhole (square pixels, principal point at the centre)."""
+    h, w = (int(v) for v in hw)
+    T = torch.as_tensor(T_a_b)
+    q = torch.as_tensor(point_b, dtype=T.dtype, device=T.device)
+    p = T[:, :3, :3] @ q + T[:, :3, 3]
+    f = 0.5 * h / torch.tan(0.5 * torch.as_tensor(fovy, dtype=T.dtype, device=T.device).reshape(-1))
+    z = p[:, 2].clamp_min(1e-6)
+    xy = torch.stack([f * p[:, 0] / z + 0.5 * w, f * p[:, 1] / z + 0.5 * h], -1)
+    return xy, p[:, 2] > 1e-6
+
+
 def calibrate_world_to_av(T_w_gripper_t0, T_gripper_ih, T_av_ih_t0):
     """Agent-view camera pose in the robot's world (base) frame from one measured frame:
     T_W->AV = T_W->gripper(t0) @ T_gripper->IH @ inv(T_AV->IH(t0))."""

@@ -1,4 +1,5 @@
-"""Image helpers shared by import, evaluation, training and deployment: resizing, grids, PNG files."""
+"""Image helpers shared by import, evaluation, training and deployment: resizing, grids, PNG files,
+hiding the gripper in agent views."""
 
 from __future__ import annotations
 
@@ -34,6 +35,43 @@ def image_grid(columns: list[torch.Tensor], rows: int | None = None, pad: int = 
             grid[y : y + img.shape[0], x : x + img.shape[1]] = img
             x += img.shape[1] + pad
     return grid
+
+
+def hide_squares(images: torch.Tensor, centres: torch.Tensor, side: int, which: torch.Tensor | None = None,
+                 fill: int = 127) -> torch.Tensor:
+    """A copy of uint8 ``images`` [B, 3, H, W] with a ``side`` x ``side`` square of ``fill`` centred
+    on each frame's pixel ``centres`` [B, 2] (x, y; clipped at the border), only where ``which``
+    [B] bool is True (None: every frame)."""
+    b, _, h, w = images.shape
+    ys = torch.arange(h, device=images.device, dtype=torch.float32)[None, :, None]
+    xs = torch.arange(w, device=images.device, dtype=torch.float32)[None, None, :]
+    c = centres.to(images.device, torch.float32)
+    half = 0.5 * side
+    inside = ((ys + 0.5 - c[:, 1, None, None]).abs() <= half) & ((xs + 0.5 - c[:, 0, None, None]).abs() <= half)
+    if which is not None:
+        inside = inside & which.to(images.device).reshape(b, 1, 1)
+    return images.masked_fill(inside[:, None], fill)
+
+
+# The point the gripper square centres on, in the in-hand camera's frame (OpenCV, metres): midway
+# between the camera and the Panda's grip site, which robosuite puts 5 cm below and 9.7 cm ahead
+# of its wrist camera, so the square covers the hand and the fingers.
+GRIPPER_IN_IH = (0.0, 0.025, 0.0485)
+
+
+def hide_gripper(av: torch.Tensor, T_av_ih: torch.Tensor, fovy: torch.Tensor, size: float,
+                 which: torch.Tensor | None = None, point=GRIPPER_IN_IH) -> torch.Tensor:
+    """Agent views ``av`` uint8 [B, 3, H, W] with the gripper covered by a grey square of side
+    ``size`` x H around where ``point`` (in the in-hand camera's frame) projects (``T_av_ih``
+    [B, 4, 4] OpenCV, ``fovy`` [B] / [B, 1] of the agent view), in frames where ``which`` [B] is
+    True. A synthesizer trained on such views cannot read the gripper off the image and has to use
+    the pose; scored on them, it shows how much it relies on seeing the arm."""
+    from synih.geometry import project_point
+
+    h, w = av.shape[-2:]
+    xy, in_front = project_point(T_av_ih.to(torch.float32), fovy.to(torch.float32), (h, w), point)
+    which = in_front if which is None else which.to(in_front.device) & in_front
+    return hide_squares(av, xy, max(1, round(size * h)), which)
 
 
 def write_png(path: Path, image: np.ndarray) -> Path:

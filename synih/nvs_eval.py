@@ -5,7 +5,9 @@ against the real one, averaged over frames, on the whole frame and on the mask o
 vary across the training split's in-hand images (most of that view - table, gripper - never
 changes, so whole-frame numbers flatter every method). LPIPS only where torchmetrics can build it
 without a download. Baselines: the agent-view image resized to the in-hand resolution, and the
-mean in-hand image of the training split.
+mean in-hand image of the training split. With ``hide_gripper`` the model is also scored on the
+same frames with the gripper covered in the agent view (``nvs_gripper_hidden``): how much of its
+quality comes from seeing the arm rather than from the pose.
 
 Latency: milliseconds per synthesized frame, split into image encoding (``encode_condition``:
 image encoder, c_concat, pose), the denoising loop (UNet calls + scheduler steps) and decoding
@@ -25,6 +27,7 @@ from torchmetrics.functional.image import peak_signal_noise_ratio, structural_si
 
 from synih import keys
 from synih.data.buffer import DemoBuffer
+from synih.images import hide_gripper as hide_gripper_in
 from synih.modules.nvs import NVSModel, NVSModule, autocast_dtype, nvs_batch
 
 LATENCY_STEPS = (50, 20, 10, 4)
@@ -166,6 +169,7 @@ def evaluate_nvs(
     seed: int = 0,
     amp: str = "auto",
     mask_threshold: float = 0.05,
+    hide_gripper: float | None = None,
     lpips: bool = True,
     latency_steps=LATENCY_STEPS,
     latency_guidance: float = 3.0,
@@ -176,6 +180,8 @@ def evaluate_nvs(
 
     Steps / guidance default to the module's settings (NVSModule) or the model config's.
     ``max_frames``: an evenly spaced subset of the split. ``latency_steps=()`` skips latency.
+    ``hide_gripper``: also score ``nvs_gripper_hidden``, synthesis from agent views whose gripper
+    is covered by a square of this fraction of the height (:func:`synih.images.hide_gripper`).
     Returns {"split", "frames", "num_steps", "guidance_scale", "sampler", "mask_fraction",
     "mask_threshold", "metrics": {method: {psnr, ssim, psnr_mask, ssim_mask[, lpips]}},
     "lpips_note", "latency": [rows of measure_latency], "device", "threads", "amp"}.
@@ -191,6 +197,8 @@ def evaluate_nvs(
         raise TypeError(f"evaluate_nvs: expected an NVSModel or NVSModule, got {type(model_or_module).__name__}")
     num_steps = model.config.num_inference_steps if num_steps is None else int(num_steps)
     guidance_scale = model.config.guidance_scale if guidance_scale is None else float(guidance_scale)
+    if hide_gripper is not None and not 0 < hide_gripper <= 1:
+        raise ValueError(f"evaluate_nvs: hide_gripper={hide_gripper}: expected a fraction of the height in (0, 1] or None")
     if split not in buffer.splits or "train" not in buffer.splits:
         raise ValueError(f"evaluate_nvs: buffer {buffer.path} needs 'train' and {split!r} splits (has {buffer.splits})")
     was_training = model.training
@@ -204,16 +212,23 @@ def evaluate_nvs(
     frames = buffer.spaced_frames(split, max_frames)
     lpips_fn, lpips_note = lpips_metric(device) if lpips else (None, "LPIPS not requested")
 
+    methods = METHODS + (("nvs_gripper_hidden",) if hide_gripper is not None else ())
+    sample_kw = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta,
+                     guidance_steps=guidance_steps)
     gen = torch.Generator(device).manual_seed(seed)
-    per = {m: {} for m in METHODS}
+    hidden_gen = torch.Generator(device).manual_seed(seed)  # the same noise as the plain pass, frame by frame
+    per = {m: {} for m in methods}
     for i in range(0, frames.batch_size[0], batch_size):
         av, ih, T, fovy = (x.to(device) for x in nvs_batch(frames[i : i + batch_size]))
         with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
-            syn = model.sample(av, T, fovy, num_steps=num_steps, guidance_scale=guidance_scale, generator=gen,
-                               sampler=sampler, eta=eta, guidance_steps=guidance_steps, out_hw=tuple(ih.shape[-2:]))
+            syn = model.sample(av, T, fovy, generator=gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
         av_resized = F.interpolate(av.float(), size=tuple(ih.shape[-2:]), mode="bilinear", antialias=True,
                                    align_corners=False).round().clamp(0, 255).to(torch.uint8)
         preds = {"nvs": syn, "av_resized": av_resized, "mean_train_ih": mean_ih.to(device).expand_as(ih)}
+        if hide_gripper is not None:
+            with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
+                preds["nvs_gripper_hidden"] = model.sample(hide_gripper_in(av, T, fovy, hide_gripper), T, fovy,
+                                                           generator=hidden_gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
         for m, pred in preds.items():
             scores = image_metrics(pred, ih, mask)
             if lpips_fn is not None:
@@ -221,7 +236,7 @@ def evaluate_nvs(
                                                for j in range(ih.shape[0])])
             for k, v in scores.items():
                 per[m].setdefault(k, []).append(v.float().cpu())
-    metrics = {m: {k: torch.cat(v).mean().item() for k, v in per[m].items()} for m in METHODS}
+    metrics = {m: {k: torch.cat(v).mean().item() for k, v in per[m].items()} for m in methods}
 
     latency = []
     if latency_steps:
@@ -243,7 +258,8 @@ def format_tables(result: dict) -> str:
              f"{100 * result['mask_fraction']:.1f}% of pixels vary in training):", "",
              "| method | PSNR dB | SSIM | PSNR mask dB | SSIM mask |" + (" LPIPS |" if "lpips" in result["metrics"]["nvs"] else ""),
              "|---|---|---|---|---|" + ("---|" if "lpips" in result["metrics"]["nvs"] else "")]
-    names = {"nvs": "NVS model", "av_resized": "agent view resized", "mean_train_ih": "mean training in-hand image"}
+    names = {"nvs": "NVS model", "av_resized": "agent view resized", "mean_train_ih": "mean training in-hand image",
+             "nvs_gripper_hidden": "NVS model, gripper hidden in the agent view"}
     for m, s in result["metrics"].items():
         row = f"| {names.get(m, m)} | {s['psnr']:.2f} | {s['ssim']:.3f} | {s['psnr_mask']:.2f} | {s['ssim_mask']:.3f} |"
         lines.append(row + (f" {s['lpips']:.3f} |" if "lpips" in s else ""))

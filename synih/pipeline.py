@@ -158,6 +158,15 @@ _SAMPLER_SPEED_KEYS = ("guidance_steps", "amp", "attention", "compile")
 _LORA_KEYS = ("finetune", "lora_rank", "lora_alpha", "lora_dropout")
 
 
+def _drop_unused_hiding(train: dict) -> dict:
+    """``train`` without the gripper-hiding settings when nothing is hidden (they shape nothing
+    then, and artifact keys stay those of runs from before the setting existed)."""
+    if not train.get("hide_gripper_prob"):
+        train.pop("hide_gripper_prob", None)
+        train.pop("hide_gripper_size", None)
+    return train
+
+
 def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
     out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
@@ -168,6 +177,7 @@ def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     train = nvs.get("train") if isinstance(nvs.get("train"), dict) else {}
     if train.get("num_demos") is None:
         train.pop("num_demos", None)
+    _drop_unused_hiding(train)
     if train.get("finetune", "full") == "full":  # the LoRA settings do not shape a fully trained model
         for key in _LORA_KEYS:
             train.pop(key, None)
@@ -296,7 +306,7 @@ def prior_configs(cfg: DictConfig):
     train = {k: v for k, v in (_plain(cfg.nvs.train) or {}).items() if k not in (*_LORA_KEYS, "num_demos")}
     train.update(finetune="full", num_steps=int(steps))
     trainer_cfg = dataclass_from(type(trainer_cfg), train, "nvs.train", device=trainer_cfg.device, seed=trainer_cfg.seed)
-    return nvs_cfg, trainer_cfg, train
+    return nvs_cfg, trainer_cfg, _drop_unused_hiding(train)
 
 
 def stage_nvs_prior(cfg: DictConfig) -> Path:
@@ -610,7 +620,9 @@ def stage_curve(cfg: DictConfig) -> Path:
 def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     """Held-out PSNR / SSIM of the synthesizer in ``nvs_dir`` (``synthesizer_dir(cfg)``: the
     student when the sampler names it) on the whole frame and the pixels that vary across the
-    dataset, and of its two baselines (agent view resized, mean training in-hand image)."""
+    dataset, and of its two baselines (agent view resized, mean training in-hand image); with
+    ``eval.nvs_hide_gripper`` also ``gripper_hidden``: the same scores when the agent view's
+    gripper is covered, so only the pose says where it is."""
     from synih.modules.nvs import load_nvs
     from synih.nvs_eval import evaluate_nvs
     from synih.transforms import synthesis_kwargs
@@ -619,11 +631,11 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
-                     latency_steps=(), lpips=False)
-    nvs = m["metrics"]["nvs"]
-    return {"psnr": nvs["psnr"], "ssim": nvs["ssim"], "psnr_mask": nvs["psnr_mask"], "ssim_mask": nvs["ssim_mask"],
-            "baselines": {k: v for k, v in m["metrics"].items() if k != "nvs"}, "frames": m["frames"],
-            "num_steps": m["num_steps"]}
+                     latency_steps=(), lpips=False, hide_gripper=cfg.eval.get("nvs_hide_gripper"))
+    nvs, hidden = m["metrics"].pop("nvs"), m["metrics"].pop("nvs_gripper_hidden", None)
+    scores = ("psnr", "ssim", "psnr_mask", "ssim_mask")
+    return {**{k: nvs[k] for k in scores}, **({"gripper_hidden": {k: hidden[k] for k in scores}} if hidden else {}),
+            "baselines": m["metrics"], "frames": m["frames"], "num_steps": m["num_steps"]}
 
 
 def nvs_adaptation(cfg: DictConfig) -> str:
@@ -730,6 +742,7 @@ def check_config(cfg: DictConfig) -> None:
     _setting(cfg, "collect.commit_every_s", float, 0.0)
     _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
+    _setting(cfg, "eval.nvs_hide_gripper", float, 0.01, 1.0, none_ok=True)
     if cfg.policy.train.get("synth_ih_prob") is not None:
         _setting(cfg, "policy.train.synth_ih_prob", float, 0.0, 1.0)
     if cfg.stage == "curve" and cfg.task.get("env_name") is None:
@@ -738,6 +751,8 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"config views.in_hand_source={cfg.views.get('in_hand_source')!r}: expected one of {IN_HAND_SOURCES}")
     policy_configs(cfg)
     if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
+        _setting(cfg, "nvs.train.hide_gripper_prob", float, 0.0, 1.0, none_ok=True)
+        _setting(cfg, "nvs.train.hide_gripper_size", float, 0.01, 1.0, none_ok=True)
         nvs_configs(cfg)
         has_base = bool(pretrain_tasks(cfg) or cfg.nvs.get("base") or cfg.nvs.get("checkpoint"))
         if cfg.nvs.train.get("finetune") == "lora" and not has_base and not cfg.nvs.get("frozen"):

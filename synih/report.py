@@ -348,7 +348,8 @@ def sweep_table(rows: list[dict], title: str, extra: dict[str, list[str]], pose:
     (direct, two-stage) and the NVS metrics where present; ``extra``: {job: the overrides it ran
     with beyond its variant's}; ``pose``: columns of the pose error (calibration sweeps)."""
     head = ["variant", "views"] + (["rotation (deg)", "translation (mm)"] if pose else [])
-    head += ["success", "two-stage", "NVS PSNR / SSIM", "NVS ms/frame"]
+    hidden = any(r.get("psnr_hidden") is not None for r in rows)
+    head += ["success", "two-stage", "NVS PSNR / SSIM"] + (["PSNR, gripper hidden"] if hidden else []) + ["NVS ms/frame"]
     common = [o for o in next(iter(extra.values()), []) if all(o in e for e in extra.values())]
     extra = {job: [o for o in e if o not in common] for job, e in extra.items()}
     head += ["other overrides"] if any(extra.values()) else []
@@ -358,8 +359,9 @@ def sweep_table(rows: list[dict], title: str, extra: dict[str, list[str]], pose:
         if pose:
             cells += ["–" if r[k] is None else f"{r[k]:g}" for k in ("rot_deg", "trans_mm")]
         cells += [_pm(r["success_mean"], r["success_std"]), _pm(r["two_stage_mean"], r["two_stage_std"]),
-                  "–" if r["psnr"] is None else f"{r['psnr']:.2f} dB / {r['ssim']:.3f}",
-                  "–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"]
+                  "–" if r["psnr"] is None else f"{r['psnr']:.2f} dB / {r['ssim']:.3f}"]
+        cells += ["–" if r.get("psnr_hidden") is None else f"{r['psnr_hidden']:.2f} dB"] if hidden else []
+        cells += ["–" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"]
         cells += [" ".join(f"`{o}`" for o in extra[r["job"]]) or "–"] if any(extra.values()) else []
         lines.append("| " + " | ".join(cells) + " |")
     sizes = sorted({(r["seeds"], r["repeats"]) for r in rows})
@@ -369,7 +371,7 @@ def sweep_table(rows: list[dict], title: str, extra: dict[str, list[str]], pose:
 
 
 SWEEP_CSV_FIELDS = ("job", "variant", "views", "success_mean", "success_std", "two_stage_mean", "two_stage_std", "psnr", "ssim",
-              "psnr_mask", "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
+              "psnr_mask", "psnr_hidden", "ms_per_frame", "rot_deg", "trans_mm", "seeds", "repeats", "overrides")
 
 
 def write_sweep_csv(rows: list[dict], path: Path) -> None:
@@ -426,19 +428,26 @@ def pose_error_plot(rows: list[dict], path: Path, title: str) -> None:
 
 def synthesizer_plot(rows: list[dict], path: Path, title: str) -> bool:
     """Where the variants' synthesizers differ: held-out PSNR per variant (whole frame, pixels
-    that vary) next to the mean-training-image baseline. Returns whether it wrote ``path``."""
+    that vary and, where scored, the whole frame with the gripper hidden in the agent view) next to
+    the mean-training-image baseline. Returns whether it wrote ``path``."""
     by_variant = {r["variant"]: r for r in rows if r["psnr"] is not None}
     if len({round(r["psnr"], 4) for r in by_variant.values()}) < 2:
         return False
     groups, values = ["whole frame", "varying pixels"], {}
     for variant, r in by_variant.items():
         values[(groups[0], variant)], values[(groups[1], variant)] = (r["psnr"], 0.0), (r["psnr_mask"] or 0.0, 0.0)
+    if all(r.get("psnr_hidden") is not None for r in by_variant.values()):
+        groups.append("gripper hidden")
+        for variant, r in by_variant.items():
+            values[(groups[2], variant)] = (r["psnr_hidden"], 0.0)
     base = next(iter(by_variant.values()))
     series = list(by_variant)
     if base["mean_ih_psnr"] is not None:
         series.append("mean training IH (baseline)")
         values[(groups[0], series[-1])] = (base["mean_ih_psnr"], 0.0)
         values[(groups[1], series[-1])] = (base["mean_ih_psnr_mask"] or 0.0, 0.0)
+        if len(groups) == 3:
+            values[(groups[2], series[-1])] = (base["mean_ih_psnr"], 0.0)
     grouped_bars(groups, series, values, path, ylabel="held-out PSNR (dB)", title=title, ylim=None)
     return True
 

@@ -41,7 +41,8 @@ from synih.transforms import PerturbPose, SynthesizeInHand
 
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
 TINY = TINY_NVS
-JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "nvs_pose_map": 3, "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 4}
+JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "nvs_pose_map": 3, "nvs_hidden_gripper": 3,
+        "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 4}
 
 
 def angle_deg(E: torch.Tensor) -> torch.Tensor:

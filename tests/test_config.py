@@ -72,6 +72,8 @@ BAD_SETTINGS = [  # override -> the one line that names it
     ("nvs.train.num_demos=0", "NVSTrainerConfig.num_demos=0: expected >= 1 or None (all)"),
     ("++nvs.model.pose_map=rays", "NVSConfig 'small': pose_map='rays', expected one of ('none', 'plucker')"),
     ("nvs.pretrain.num_steps=0", "config nvs.pretrain.num_steps=0: expected an integer >= 1 (or null)"),
+    ("nvs.train.hide_gripper_prob=1.5", "config nvs.train.hide_gripper_prob=1.5: expected a number >= 0.0 and <= 1.0"),
+    ("eval.nvs_hide_gripper=0", "config eval.nvs_hide_gripper=0: expected a number >= 0.01 and <= 1.0 (or null)"),
 ]
 
 

@@ -96,6 +96,24 @@ def test_plucker_rays_are_the_target_cameras_pixel_rays_in_the_reference_frame()
     torch.testing.assert_close(m[1, :, 0, 5], torch.linalg.cross(o, R @ (ray / ray.norm())))
 
 
+def test_project_point_matches_the_pinhole_intrinsics():
+    """A point of camera b's frame lands where K [R|t] puts it in camera a's image."""
+    rng = np.random.default_rng(0)
+    T = torch.tensor(random_se3(rng, 4))
+    T[:, :3, 3] = torch.tensor([[0.1, -0.2, 1.5], [-0.3, 0.1, 0.8], [0.0, 0.0, 2.0], [0.2, 0.1, -1.0]])
+    q = (0.05, -0.02, 0.1)
+    xy, in_front = G.project_point(T, torch.full((4,), math.radians(50.0), dtype=torch.float64), (48, 64), q)
+    K = torch.tensor(G.intrinsics_from_fovy(math.radians(50.0), 48, 64))
+    p = T[:, :3, :3] @ torch.tensor(q, dtype=torch.float64) + T[:, :3, 3]
+    uvw = p @ K.T
+    torch.testing.assert_close(xy[in_front], (uvw[:, :2] / uvw[:, 2:])[in_front])
+    assert in_front.tolist() == (p[:, 2] > 0).tolist() and in_front.sum() >= 3
+    ahead = torch.eye(4, dtype=torch.float64)[None].clone()
+    ahead[0, 2, 3] = 1.0
+    centre, _ = G.project_point(ahead, torch.tensor([1.0]), (48, 64))
+    torch.testing.assert_close(centre, torch.tensor([[32.0, 24.0]], dtype=torch.float64))  # the principal point
+
+
 def test_quaternion_matches_scipy():
     q = Rotation.random(4, random_state=4).as_quat()  # xyzw
     np.testing.assert_allclose(G.quat_xyzw_to_matrix(q), Rotation.from_quat(q).as_matrix(), atol=1e-12)

@@ -183,6 +183,53 @@ def test_evaluate_nvs_passes_the_guidance_interval(buffer):
     assert none == plain and full != plain
 
 
+def test_the_gripper_square_covers_the_simulators_grip_site(buffer):
+    """On rendered Lift frames the square sits where the simulator's own camera matrices put the
+    grip site (eef_pos in the world), and training with hide_gripper_prob=1 covers it in every view."""
+    from synih.images import hide_gripper
+
+    frames = buffer.frames("train")[:40].apply(lambda x: x.as_subclass(torch.Tensor))
+    av, _, T, fovy = nvs_batch(frames)
+    c2w = frames.get(keys.extrinsic_key(keys.AGENTVIEW)).double()
+    K = frames.get(keys.intrinsic_key(keys.AGENTVIEW)).double()
+    eef = frames.get(keys.EEF_POS).double()
+    eef = torch.cat([eef, torch.ones_like(eef[:, :1])], -1)
+    p = (K @ (torch.linalg.inv(c2w) @ eef[..., None])[:, :3])[..., 0]
+    site = (p[:, :2] / p[:, 2:]).round().long()  # the grip site's pixel (x, y)
+    hidden = hide_gripper(av, T, fovy, 0.3)
+    inside = ((site >= 0) & (site < SIZE)).all(-1)
+    assert inside.sum() >= 20
+    px = hidden[inside.nonzero()[:, 0], :, site[inside, 1], site[inside, 0]]
+    assert (px == 127).all()  # covered
+    assert (hidden != av).any(dim=(1, 2, 3)).float().mean() > 0.5  # most views change
+    assert ((hidden != av).float().mean(dim=(1, 2, 3)) < 0.2).all()  # by a square, not the whole frame
+
+    seen = []
+
+    class Spy(NVSModel):
+        def training_loss(self, av_image, *args, **kwargs):
+            seen.append(av_image.clone())
+            return super().training_loss(av_image, *args, **kwargs)
+
+    torch.manual_seed(0)
+    trainer = NVSTrainer(Spy(NVSConfig(**TINY)), NVSTrainerConfig(**{**FAST, "use_ema": False, "hide_gripper_prob": 1.0}),
+                         buffer.path.parent / "hide_run")
+    batch = frames[:8]
+    trainer.train_step([batch])
+    torch.testing.assert_close(seen[0], hide_gripper(nvs_batch(batch)[0], nvs_batch(batch)[2], nvs_batch(batch)[3], 0.3))
+
+
+def test_evaluate_nvs_scores_synthesis_with_the_gripper_hidden(buffer):
+    model = _tiny_model().eval()
+    kw = dict(num_steps=2, guidance_scale=1.0, max_frames=6, amp="none", latency_steps=(), lpips=False)
+    plain = evaluate_nvs(model, buffer, "valid", **kw)["metrics"]
+    res = evaluate_nvs(model, buffer, "valid", hide_gripper=0.5, **kw)["metrics"]
+    assert res["nvs"] == plain["nvs"]  # the hidden pass leaves the plain scores alone
+    assert set(res["nvs_gripper_hidden"]) == set(res["nvs"]) and res["nvs_gripper_hidden"] != res["nvs"]
+    with pytest.raises(ValueError, match="hide_gripper=0"):
+        evaluate_nvs(model, buffer, "valid", hide_gripper=0.0, **kw)
+
+
 def test_timed_sample_equals_sample(buffer):
     model = _tiny_model().eval()
     av, _, T, fovy = nvs_batch(buffer.frames("valid")[:3].apply(lambda x: x.as_subclass(torch.Tensor)))
@@ -198,6 +245,8 @@ def test_config_errors_are_clear(buffer, tmp_path):
         NVSTrainerConfig(grad_accum=0)
     with pytest.raises(ValueError, match="amp"):
         NVSTrainerConfig(amp="fp16")
+    with pytest.raises(ValueError, match="hide_gripper_prob=1.5"):
+        NVSTrainerConfig(hide_gripper_prob=1.5)
     with pytest.raises(ValueError, match="no 'test' split"):
         train_nvs(buffer, NVSConfig(**TINY), NVSTrainerConfig(**{**FAST, "val_split": "test"}), tmp_path)
     with pytest.raises(FileNotFoundError, match="base_dir"):

@@ -29,7 +29,7 @@ from tensordict import TensorDict
 from torchmetrics.functional.image import peak_signal_noise_ratio, structural_similarity_index_measure
 
 from synih.data.buffer import DemoBuffer, MultiTaskFrames
-from synih.images import image_grid, write_png
+from synih.images import hide_gripper, image_grid, write_png
 from synih.modules.lora import prepare_lora_finetune, save_lora
 from synih.modules.nvs import NVSConfig, NVSModel, load_nvs, load_zeronvs, nvs_batch, save_nvs
 from synih.training.trainer import Logger, Trainer
@@ -47,6 +47,9 @@ class NVSTrainerConfig:
     ``finetune``: "full" trains every NVS weight except the VAE (frozen, as in ZeroNVS) and a frozen
     image encoder; "lora" trains PEFT adapters on the UNet attention projections (+ cc_projection
     if ``train_cc_projection``) of the base model given to ``train_nvs``.
+    ``hide_gripper_prob``: the fraction of training frames whose agent view has the gripper covered
+    (a grey square of ``hide_gripper_size`` x the height where the in-hand camera projects), so the
+    model must take the gripper's place from the pose, as on a robot whose arm leaves the view.
     """
 
     num_steps: int = 2000
@@ -66,6 +69,8 @@ class NVSTrainerConfig:
     device: str = "cpu"
     time_budget_s: float | None = None
     num_demos: int | None = None
+    hide_gripper_prob: float = 0.0
+    hide_gripper_size: float = 0.3
     checkpoint_every: int = 200
     keep_checkpoints: int = 2
     log_every: int = 20
@@ -101,6 +106,9 @@ class NVSTrainerConfig:
             raise ValueError(f"NVSTrainerConfig.finetune={self.finetune!r}: expected 'full' or 'lora'")
         if self.num_demos is not None and self.num_demos < 1:
             raise ValueError(f"NVSTrainerConfig.num_demos={self.num_demos}: expected >= 1 or None (all)")
+        if not 0.0 <= self.hide_gripper_prob <= 1.0 or not 0.0 < self.hide_gripper_size <= 1.0:
+            raise ValueError(f"NVSTrainerConfig hide_gripper_prob={self.hide_gripper_prob}, hide_gripper_size="
+                             f"{self.hide_gripper_size}: expected a probability in [0, 1] and a fraction in (0, 1]")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"NVSTrainerConfig.time_budget_s={self.time_budget_s}: expected > 0 or None")
 
@@ -215,6 +223,9 @@ class NVSTrainer(Trainer):
         total = 0.0
         for td in batches:
             av, ih, T, fovy = (x.to(self.device) for x in nvs_batch(td))
+            if self.cfg.hide_gripper_prob > 0:
+                which = torch.rand(av.shape[0], generator=gen, device=self.device) < self.cfg.hide_gripper_prob
+                av = hide_gripper(av, T, fovy, self.cfg.hide_gripper_size, which)
             with self.autocast():
                 loss = self.model.training_loss(av, ih, T, fovy, generator=gen) / len(batches)
             self.check_loss(loss)

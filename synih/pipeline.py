@@ -90,8 +90,9 @@ def stage_collect(cfg: DictConfig, locked: bool = False) -> Path:
 
 
 def ensure_demos(cfg: DictConfig) -> Path:
-    """The task's demonstrations, collected first if missing. Jobs sharing ``data.root`` take
-    turns: one collects while the others wait, then find the file."""
+    """The task's demonstrations, collected first if missing, extended if the file holds fewer
+    than ``collect.num_demos`` (a file with more is refused: the models would not be the ones the
+    config names). Jobs sharing ``data.root`` take turns: one collects while the others wait."""
     from synih.artifacts import file_lock
 
     path = demos_path(cfg)
@@ -100,7 +101,25 @@ def ensure_demos(cfg: DictConfig) -> Path:
             if not path.exists():
                 return stage_collect(cfg, locked=True)
     check_demos_task(cfg, path)
+    if cfg.task.get("env_name") is None:  # a real-robot recording holds what was recorded
+        return path
+    have, want = demo_count(path), int(cfg.collect.num_demos)
+    if have > want:
+        raise ValueError(f"{path}: holds {have} demonstrations but collect.num_demos={want} (task.cpu.num_demos at "
+                         f"profile=cpu); set it to {have} or point data.root elsewhere")
+    if have < want:
+        print(f"[collect] {path} holds {have} of collect.num_demos={want} demonstrations: collecting the rest")
+        stage_collect(cfg)
     return path
+
+
+def demo_count(path: Path) -> int:
+    """The number of demonstrations (``data/demo_N`` groups) in a dataset file."""
+    from synih.data import schema
+    from synih.data.validate import open_h5
+
+    with open_h5(path) as f:
+        return len(schema.sorted_demo_names(f["data"].keys()))
 
 
 def check_demos_task(cfg: DictConfig, path: Path) -> None:

@@ -23,6 +23,29 @@ NOISE = ("robosuite_models", "mink-based", "gymnasium is not installed", "gym is
          "Loading controller configuration", "OpenGL_accelerate")
 
 
+def test_demonstrations_are_extended_to_the_configured_number_and_a_larger_file_is_refused(tmp_path):
+    """The models must be those the config names: a file with fewer demonstrations than
+    collect.num_demos is extended (the first ones kept), one with more is a one-line error."""
+    from hydra import compose, initialize_config_dir
+
+    from synih.data.hdf5 import open_dataset
+    from synih.pipeline import demo_count, ensure_demos
+
+    def cfg(n):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            return compose("config", overrides=["profile=smoke", f"data.root={tmp_path}", f"collect.num_demos={n}",
+                                                "collect.workers=0"])
+
+    path = ensure_demos(cfg(1))
+    with open_dataset(path) as r:
+        first = r.episode(r.demos[0]).arrays()["actions"].copy()
+    assert ensure_demos(cfg(2)) == path and demo_count(path) == 2
+    with open_dataset(path) as r:
+        assert (r.episode(r.demos[0]).arrays()["actions"] == first).all()
+    with pytest.raises(ValueError, match=r"demos.hdf5: holds 2 demonstrations but collect.num_demos=1"):
+        ensure_demos(cfg(1))
+
+
 @pytest.mark.slow
 def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     data = f"data.root={tmp_path / 'data'}"

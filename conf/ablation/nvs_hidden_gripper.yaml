@@ -3,7 +3,7 @@
 # scored with the gripper covered in all held-out agent views (eval.nvs_hide_gripper, the
 # "PSNR, gripper hidden" column). visible is nvs_pose_map's full variant (the same model).
 # A sweep definition read by `python -m synih.ablate nvs_hidden_gripper`, not a config group of train.py.
-title: synthesizer trained with the gripper hidden in half the agent views (Plücker ray map)
+title: gripper hidden in half the training agent views (Plücker map)
 views: [av_synih]
 variants:
   visible: [++nvs.model.pose_map=plucker]

@@ -66,7 +66,8 @@ nvs:                 # shared by every nvs= (the group file holds the model, tra
   train:
     num_demos: null   # train on the first N training demonstrations only (null: all)
     hide_gripper_prob: 0.0  # cover the gripper in this fraction of the training agent views (the pose must place it)
-    hide_gripper_size: 0.3  #   with a grey square of this fraction of the image height around the wrist camera
+    hide_gripper_size: 0.5  #   with a grey square of this fraction of the image height (the hand and most of the arm),
+    hide_gripper_decoys: 1  #   shifted at random and this many more anywhere, so where the squares are says nothing
     finetune: full    # full | lora: how a base (nvs.base, nvs.checkpoint, nvs.pretrain) is adapted
     lora_rank: 16     # LoRA on the UNet's attention projections: a rank the small UNet fits
     lora_alpha: 32    #   (nvs=zeronvs: the paper's 128 / 256)
@@ -81,7 +82,8 @@ eval:
   retries: 2          # re-runs of a batch whose eval worker died; then its trials are errors, not failures
   videos: 2           # first N trials -> videos/seed<S>_repeat<R>.mp4 (agent view | real in-hand | synthesized)
   nvs_frames: 256     # held-out frames for the NVS PSNR / SSIM
-  nvs_hide_gripper: 0.3  # also score them with the gripper covered in the agent view (this fraction of the height; null: skip)
+  nvs_hide_gripper: 0.5  # also score them with the gripper covered in the agent view (this fraction of the height; null: skip)
+  nvs_hide_gripper_decoys: 1  #   and this many decoy squares (the same on every run)
   pose_noise:         # hand-eye calibration error (views=av_synih): T_AV->IH @ E per episode, E of exactly
     rot_deg: 0.0      #   this rotation angle about a random axis (degrees)
     trans_mm: 0.0     #   and this translation norm in a random direction (mm); 0, 0 = the exact pose

@@ -39,15 +39,16 @@ def image_grid(columns: list[torch.Tensor], rows: int | None = None, pad: int = 
 
 def hide_squares(images: torch.Tensor, centres: torch.Tensor, side: int, which: torch.Tensor | None = None,
                  fill: int = 127) -> torch.Tensor:
-    """A copy of uint8 ``images`` [B, 3, H, W] with a ``side`` x ``side`` square of ``fill`` centred
-    on each frame's pixel ``centres`` [B, 2] (x, y; clipped at the border), only where ``which``
-    [B] bool is True (None: every frame)."""
+    """A copy of uint8 ``images`` [B, 3, H, W] with ``side`` x ``side`` squares of ``fill`` centred
+    on each frame's pixel ``centres`` ([B, 2] or [B, K, 2]: x, y; clipped at the border), only
+    where ``which`` [B] bool is True (None: every frame)."""
     b, _, h, w = images.shape
-    ys = torch.arange(h, device=images.device, dtype=torch.float32)[None, :, None]
-    xs = torch.arange(w, device=images.device, dtype=torch.float32)[None, None, :]
-    c = centres.to(images.device, torch.float32)
+    c = centres.to(images.device, torch.float32).reshape(b, -1, 2)
+    ys = torch.arange(h, device=images.device, dtype=torch.float32)[None, None, :, None]
+    xs = torch.arange(w, device=images.device, dtype=torch.float32)[None, None, None, :]
     half = 0.5 * side
-    inside = ((ys + 0.5 - c[:, 1, None, None]).abs() <= half) & ((xs + 0.5 - c[:, 0, None, None]).abs() <= half)
+    inside = (((ys + 0.5 - c[..., 1, None, None]).abs() <= half)
+              & ((xs + 0.5 - c[..., 0, None, None]).abs() <= half)).any(1)  # [B, H, W]
     if which is not None:
         inside = inside & which.to(images.device).reshape(b, 1, 1)
     return images.masked_fill(inside[:, None], fill)
@@ -60,18 +61,29 @@ GRIPPER_IN_IH = (0.0, 0.025, 0.0485)
 
 
 def hide_gripper(av: torch.Tensor, T_av_ih: torch.Tensor, fovy: torch.Tensor, size: float,
-                 which: torch.Tensor | None = None, point=GRIPPER_IN_IH) -> torch.Tensor:
+                 which: torch.Tensor | None = None, *, decoys: int = 0, generator: torch.Generator | None = None,
+                 point=GRIPPER_IN_IH) -> torch.Tensor:
     """Agent views ``av`` uint8 [B, 3, H, W] with the gripper covered by a grey square of side
     ``size`` x H around where ``point`` (in the in-hand camera's frame) projects (``T_av_ih``
     [B, 4, 4] OpenCV, ``fovy`` [B] / [B, 1] of the agent view), in frames where ``which`` [B] is
-    True. A synthesizer trained on such views cannot read the gripper off the image and has to use
-    the pose; scored on them, it shows how much it relies on seeing the arm."""
+    True. With ``decoys`` > 0 the square is shifted at random (up to 0.4 of its side, so it still
+    covers the point) and that many more squares land anywhere in the frame (``generator``): the
+    squares' places then do not say where the gripper is. A synthesizer trained on such views has
+    to take the gripper's place from the pose; scored on them, it shows how much it relies on
+    seeing the arm."""
     from synih.geometry import project_point
 
     h, w = av.shape[-2:]
+    side = max(1, round(size * h))
     xy, in_front = project_point(T_av_ih.to(torch.float32), fovy.to(torch.float32), (h, w), point)
+    centres = xy[:, None]
+    if decoys:
+        u = lambda *shape: torch.rand(*shape, generator=generator, device=generator.device if generator else "cpu")  # noqa: E731
+        shift = (u(xy.shape[0], 1, 2).to(xy.device) - 0.5) * 0.8 * side
+        extra = u(xy.shape[0], decoys, 2).to(xy.device) * torch.tensor([w, h], dtype=xy.dtype, device=xy.device)
+        centres = torch.cat([centres + shift, extra], 1)
     which = in_front if which is None else which.to(in_front.device) & in_front
-    return hide_squares(av, xy, max(1, round(size * h)), which)
+    return hide_squares(av, centres, side, which)
 
 
 def write_png(path: Path, image: np.ndarray) -> Path:

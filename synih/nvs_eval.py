@@ -170,6 +170,7 @@ def evaluate_nvs(
     amp: str = "auto",
     mask_threshold: float = 0.05,
     hide_gripper: float | None = None,
+    hide_gripper_decoys: int = 1,
     lpips: bool = True,
     latency_steps=LATENCY_STEPS,
     latency_guidance: float = 3.0,
@@ -181,7 +182,8 @@ def evaluate_nvs(
     Steps / guidance default to the module's settings (NVSModule) or the model config's.
     ``max_frames``: an evenly spaced subset of the split. ``latency_steps=()`` skips latency.
     ``hide_gripper``: also score ``nvs_gripper_hidden``, synthesis from agent views whose gripper
-    is covered by a square of this fraction of the height (:func:`synih.images.hide_gripper`).
+    is covered by a square of this fraction of the height, with ``hide_gripper_decoys`` more
+    (:func:`synih.images.hide_gripper`; the same squares on every call).
     Returns {"split", "frames", "num_steps", "guidance_scale", "sampler", "mask_fraction",
     "mask_threshold", "metrics": {method: {psnr, ssim, psnr_mask, ssim_mask[, lpips]}},
     "lpips_note", "latency": [rows of measure_latency], "device", "threads", "amp"}.
@@ -217,6 +219,7 @@ def evaluate_nvs(
                      guidance_steps=guidance_steps)
     gen = torch.Generator(device).manual_seed(seed)
     hidden_gen = torch.Generator(device).manual_seed(seed)  # the same noise as the plain pass, frame by frame
+    squares_gen = torch.Generator(device).manual_seed(seed)
     per = {m: {} for m in methods}
     for i in range(0, frames.batch_size[0], batch_size):
         av, ih, T, fovy = (x.to(device) for x in nvs_batch(frames[i : i + batch_size]))
@@ -227,7 +230,8 @@ def evaluate_nvs(
         preds = {"nvs": syn, "av_resized": av_resized, "mean_train_ih": mean_ih.to(device).expand_as(ih)}
         if hide_gripper is not None:
             with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
-                preds["nvs_gripper_hidden"] = model.sample(hide_gripper_in(av, T, fovy, hide_gripper), T, fovy,
+                preds["nvs_gripper_hidden"] = model.sample(hide_gripper_in(av, T, fovy, hide_gripper, decoys=hide_gripper_decoys,
+                                                                           generator=squares_gen), T, fovy,
                                                            generator=hidden_gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
         for m, pred in preds.items():
             scores = image_metrics(pred, ih, mask)

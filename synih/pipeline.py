@@ -183,6 +183,7 @@ def _drop_unused_hiding(train: dict) -> dict:
     if not train.get("hide_gripper_prob"):
         train.pop("hide_gripper_prob", None)
         train.pop("hide_gripper_size", None)
+        train.pop("hide_gripper_decoys", None)
     return train
 
 
@@ -650,7 +651,8 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
-                     latency_steps=(), lpips=False, hide_gripper=cfg.eval.get("nvs_hide_gripper"))
+                     latency_steps=(), lpips=False, hide_gripper=cfg.eval.get("nvs_hide_gripper"),
+                     hide_gripper_decoys=int(cfg.eval.get("nvs_hide_gripper_decoys") or 0))
     nvs, hidden = m["metrics"].pop("nvs"), m["metrics"].pop("nvs_gripper_hidden", None)
     scores = ("psnr", "ssim", "psnr_mask", "ssim_mask")
     return {**{k: nvs[k] for k in scores}, **({"gripper_hidden": {k: hidden[k] for k in scores}} if hidden else {}),
@@ -762,6 +764,7 @@ def check_config(cfg: DictConfig) -> None:
     _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
     _setting(cfg, "eval.nvs_hide_gripper", float, 0.01, 1.0, none_ok=True)
+    _setting(cfg, "eval.nvs_hide_gripper_decoys", int, 0, none_ok=True)
     if cfg.policy.train.get("synth_ih_prob") is not None:
         _setting(cfg, "policy.train.synth_ih_prob", float, 0.0, 1.0)
     if cfg.stage == "curve" and cfg.task.get("env_name") is None:
@@ -772,6 +775,7 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
         _setting(cfg, "nvs.train.hide_gripper_prob", float, 0.0, 1.0, none_ok=True)
         _setting(cfg, "nvs.train.hide_gripper_size", float, 0.01, 1.0, none_ok=True)
+        _setting(cfg, "nvs.train.hide_gripper_decoys", int, 0, none_ok=True)
         nvs_configs(cfg)
         has_base = bool(pretrain_tasks(cfg) or cfg.nvs.get("base") or cfg.nvs.get("checkpoint"))
         if cfg.nvs.train.get("finetune") == "lora" and not has_base and not cfg.nvs.get("frozen"):

@@ -25,3 +25,9 @@ def test_hide_squares_fills_exactly_the_square_around_each_centre_of_the_chosen_
 def test_hide_squares_covers_side_squared_pixels_inside_the_image(side):
     out = hide_squares(torch.zeros(1, 3, 9, 9, dtype=torch.uint8), torch.tensor([[4.5, 4.5]]), side=side, fill=1)
     assert int(out[0, 0].sum()) == side * side
+
+
+def test_hide_squares_takes_several_squares_per_frame():
+    centres = torch.tensor([[[1.0, 1.0], [7.0, 7.0]]])  # [B=1, K=2, 2]
+    out = hide_squares(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), centres, side=2, fill=1)
+    assert int(out[0, 0].sum()) == 8 and out[0, 0, 0, 0] == 1 and out[0, 0, 7, 7] == 1

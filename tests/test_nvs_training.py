@@ -183,26 +183,47 @@ def test_evaluate_nvs_passes_the_guidance_interval(buffer):
     assert none == plain and full != plain
 
 
+def _pixels(frames, world_points):
+    """AV pixels (x, y) [B, 2] of world points [B, 3] through the simulator's own camera matrices."""
+    c2w = frames.get(keys.extrinsic_key(keys.AGENTVIEW)).double()
+    K = frames.get(keys.intrinsic_key(keys.AGENTVIEW)).double()
+    p = torch.cat([world_points.double(), torch.ones_like(world_points[:, :1]).double()], -1)
+    p = (K @ (torch.linalg.inv(c2w) @ p[..., None])[:, :3])[..., 0]
+    return (p[:, :2] / p[:, 2:]).floor().long()
+
+
 def test_the_gripper_square_covers_the_simulators_grip_site(buffer):
     """On rendered Lift frames the square sits where the simulator's own camera matrices put the
-    grip site (eef_pos in the world), and training with hide_gripper_prob=1 covers it in every view."""
-    from synih.images import hide_gripper
+    grip site (eef_pos in the world); with decoys it is shifted but still covers the point it is
+    placed on, more of the frame is covered, and the same generator seed gives the same squares."""
+    from synih.images import GRIPPER_IN_IH, hide_gripper
 
     frames = buffer.frames("train")[:40].apply(lambda x: x.as_subclass(torch.Tensor))
     av, _, T, fovy = nvs_batch(frames)
-    c2w = frames.get(keys.extrinsic_key(keys.AGENTVIEW)).double()
-    K = frames.get(keys.intrinsic_key(keys.AGENTVIEW)).double()
-    eef = frames.get(keys.EEF_POS).double()
-    eef = torch.cat([eef, torch.ones_like(eef[:, :1])], -1)
-    p = (K @ (torch.linalg.inv(c2w) @ eef[..., None])[:, :3])[..., 0]
-    site = (p[:, :2] / p[:, 2:]).round().long()  # the grip site's pixel (x, y)
+
+    def covered(hidden, pixels):
+        inside = ((pixels >= 0) & (pixels < SIZE)).all(-1)
+        assert inside.sum() >= 20
+        return (hidden[inside.nonzero()[:, 0], :, pixels[inside, 1], pixels[inside, 0]] == 127).all()
+
     hidden = hide_gripper(av, T, fovy, 0.3)
-    inside = ((site >= 0) & (site < SIZE)).all(-1)
-    assert inside.sum() >= 20
-    px = hidden[inside.nonzero()[:, 0], :, site[inside, 1], site[inside, 0]]
-    assert (px == 127).all()  # covered
+    assert covered(hidden, _pixels(frames, frames.get(keys.EEF_POS)))
     assert (hidden != av).any(dim=(1, 2, 3)).float().mean() > 0.5  # most views change
     assert ((hidden != av).float().mean(dim=(1, 2, 3)) < 0.2).all()  # by a square, not the whole frame
+
+    ih_c2w = frames.get(keys.extrinsic_key(keys.EYE_IN_HAND)).double()
+    point = (ih_c2w[:, :3, :3] @ torch.tensor(GRIPPER_IN_IH, dtype=torch.float64) + ih_c2w[:, :3, 3])
+    plain = hide_gripper(av, T, fovy, 0.5)
+    decoyed = hide_gripper(av, T, fovy, 0.5, decoys=2, generator=torch.Generator().manual_seed(0))
+    assert covered(decoyed, _pixels(frames, point))
+    assert (decoyed == 127).float().mean() > (plain == 127).float().mean()
+    again = hide_gripper(av, T, fovy, 0.5, decoys=2, generator=torch.Generator().manual_seed(0))
+    other = hide_gripper(av, T, fovy, 0.5, decoys=2, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(again, decoyed) and not torch.equal(other, decoyed)
+
+
+def test_training_with_hide_gripper_prob_1_hides_the_gripper_in_every_view(buffer, tmp_path):
+    from synih.images import hide_gripper
 
     seen = []
 
@@ -211,19 +232,21 @@ def test_the_gripper_square_covers_the_simulators_grip_site(buffer):
             seen.append(av_image.clone())
             return super().training_loss(av_image, *args, **kwargs)
 
+    batch = buffer.frames("train")[:8].apply(lambda x: x.as_subclass(torch.Tensor))
+    av, _, T, fovy = nvs_batch(batch)
     torch.manual_seed(0)
-    trainer = NVSTrainer(Spy(NVSConfig(**TINY)), NVSTrainerConfig(**{**FAST, "use_ema": False, "hide_gripper_prob": 1.0}),
-                         buffer.path.parent / "hide_run")
-    batch = frames[:8]
-    trainer.train_step([batch])
-    torch.testing.assert_close(seen[0], hide_gripper(nvs_batch(batch)[0], nvs_batch(batch)[2], nvs_batch(batch)[3], 0.3))
+    cfg = {**FAST, "use_ema": False, "hide_gripper_prob": 1.0, "hide_gripper_size": 0.3, "hide_gripper_decoys": 0}
+    NVSTrainer(Spy(NVSConfig(**TINY)), NVSTrainerConfig(**cfg), tmp_path / "plain").train_step([batch])
+    torch.testing.assert_close(seen[0], hide_gripper(av, T, fovy, 0.3))
+    NVSTrainer(Spy(NVSConfig(**TINY)), NVSTrainerConfig(**{**cfg, "hide_gripper_decoys": 2}), tmp_path / "decoys").train_step([batch])
+    assert (seen[1] == 127).sum() > (seen[0] == 127).sum()
 
 
 def test_evaluate_nvs_scores_synthesis_with_the_gripper_hidden(buffer):
     model = _tiny_model().eval()
     kw = dict(num_steps=2, guidance_scale=1.0, max_frames=6, amp="none", latency_steps=(), lpips=False)
     plain = evaluate_nvs(model, buffer, "valid", **kw)["metrics"]
-    res = evaluate_nvs(model, buffer, "valid", hide_gripper=0.5, **kw)["metrics"]
+    res = evaluate_nvs(model, buffer, "valid", hide_gripper=0.5, hide_gripper_decoys=2, **kw)["metrics"]
     assert res["nvs"] == plain["nvs"]  # the hidden pass leaves the plain scores alone
     assert set(res["nvs_gripper_hidden"]) == set(res["nvs"]) and res["nvs_gripper_hidden"] != res["nvs"]
     with pytest.raises(ValueError, match="hide_gripper=0"):

@@ -48,7 +48,8 @@ class NVSTrainerConfig:
     image encoder; "lora" trains PEFT adapters on the UNet attention projections (+ cc_projection
     if ``train_cc_projection``) of the base model given to ``train_nvs``.
     ``hide_gripper_prob``: the fraction of training frames whose agent view has the gripper covered
-    (a grey square of ``hide_gripper_size`` x the height where the in-hand camera projects), so the
+    (a grey square of ``hide_gripper_size`` x the height where the in-hand camera projects, shifted
+    at random, and ``hide_gripper_decoys`` more anywhere: :func:`synih.images.hide_gripper`), so the
     model must take the gripper's place from the pose, as on a robot whose arm leaves the view.
     """
 
@@ -70,7 +71,8 @@ class NVSTrainerConfig:
     time_budget_s: float | None = None
     num_demos: int | None = None
     hide_gripper_prob: float = 0.0
-    hide_gripper_size: float = 0.3
+    hide_gripper_size: float = 0.5
+    hide_gripper_decoys: int = 1
     checkpoint_every: int = 200
     keep_checkpoints: int = 2
     log_every: int = 20
@@ -106,9 +108,10 @@ class NVSTrainerConfig:
             raise ValueError(f"NVSTrainerConfig.finetune={self.finetune!r}: expected 'full' or 'lora'")
         if self.num_demos is not None and self.num_demos < 1:
             raise ValueError(f"NVSTrainerConfig.num_demos={self.num_demos}: expected >= 1 or None (all)")
-        if not 0.0 <= self.hide_gripper_prob <= 1.0 or not 0.0 < self.hide_gripper_size <= 1.0:
+        if not 0.0 <= self.hide_gripper_prob <= 1.0 or not 0.0 < self.hide_gripper_size <= 1.0 or self.hide_gripper_decoys < 0:
             raise ValueError(f"NVSTrainerConfig hide_gripper_prob={self.hide_gripper_prob}, hide_gripper_size="
-                             f"{self.hide_gripper_size}: expected a probability in [0, 1] and a fraction in (0, 1]")
+                             f"{self.hide_gripper_size}, hide_gripper_decoys={self.hide_gripper_decoys}: expected a "
+                             "probability in [0, 1], a fraction in (0, 1] and a count >= 0")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"NVSTrainerConfig.time_budget_s={self.time_budget_s}: expected > 0 or None")
 
@@ -225,7 +228,8 @@ class NVSTrainer(Trainer):
             av, ih, T, fovy = (x.to(self.device) for x in nvs_batch(td))
             if self.cfg.hide_gripper_prob > 0:
                 which = torch.rand(av.shape[0], generator=gen, device=self.device) < self.cfg.hide_gripper_prob
-                av = hide_gripper(av, T, fovy, self.cfg.hide_gripper_size, which)
+                av = hide_gripper(av, T, fovy, self.cfg.hide_gripper_size, which, decoys=self.cfg.hide_gripper_decoys,
+                                  generator=gen)
             with self.autocast():
                 loss = self.model.training_loss(av, ih, T, fovy, generator=gen) / len(batches)
             self.check_loss(loss)

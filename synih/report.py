@@ -232,7 +232,7 @@ def curve_table(curves: list[dict]) -> str:
     lines = ["| task | views | " + " | ".join(f"step {s}" for s in steps) + " |", "|---|---|" + "---|" * len(steps)]
     for c in sorted(curves, key=lambda c: (c["task"], c["views"])):
         at = {p["step"]: p for p in c["points"]}
-        cells = [f"{at[s]['success_rate_mean']:.2f} ± {at[s]['success_rate_std']:.2f}" if s in at else "" for s in steps]
+        cells = [f"{at[s]['success_rate_mean']:.2f} ± {at[s]['success_rate_std']:.2f}" if s in at else "–" for s in steps]
         lines.append(f"| {c['task']} | {c.get('label') or c['views']} | " + " | ".join(cells) + " |")
     n = {(len(c["seeds"]), c["repeats"]) for c in curves}
     lines += ["", "success rate at each step checkpoint (EMA weights), mean ± std over repeats; "

@@ -78,9 +78,11 @@ def hide_gripper(av: torch.Tensor, T_av_ih: torch.Tensor, fovy: torch.Tensor, si
     xy, in_front = project_point(T_av_ih.to(torch.float32), fovy.to(torch.float32), (h, w), point)
     centres = xy[:, None]
     if decoys:
-        u = lambda *shape: torch.rand(*shape, generator=generator, device=generator.device if generator else "cpu")  # noqa: E731
-        shift = (u(xy.shape[0], 1, 2).to(xy.device) - 0.5) * 0.8 * side
-        extra = u(xy.shape[0], decoys, 2).to(xy.device) * torch.tensor([w, h], dtype=xy.dtype, device=xy.device)
+        device = generator.device if generator is not None else "cpu"
+        shift = torch.rand(xy.shape[0], 1, 2, generator=generator, device=device).to(xy.device)
+        shift = (shift - 0.5) * 0.8 * side  # the gripper's square moves, still covering the point
+        extra = torch.rand(xy.shape[0], decoys, 2, generator=generator, device=device).to(xy.device)
+        extra = extra * torch.tensor([w, h], dtype=xy.dtype, device=xy.device)  # decoys anywhere
         centres = torch.cat([centres + shift, extra], 1)
     which = in_front if which is None else which.to(in_front.device) & in_front
     return hide_squares(av, centres, side, which)

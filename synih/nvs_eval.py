@@ -223,16 +223,15 @@ def evaluate_nvs(
     per = {m: {} for m in methods}
     for i in range(0, frames.batch_size[0], batch_size):
         av, ih, T, fovy = (x.to(device) for x in nvs_batch(frames[i : i + batch_size]))
-        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
-            syn = model.sample(av, T, fovy, generator=gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
         av_resized = F.interpolate(av.float(), size=tuple(ih.shape[-2:]), mode="bilinear", antialias=True,
                                    align_corners=False).round().clamp(0, 255).to(torch.uint8)
-        preds = {"nvs": syn, "av_resized": av_resized, "mean_train_ih": mean_ih.to(device).expand_as(ih)}
-        if hide_gripper is not None:
-            with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
-                preds["nvs_gripper_hidden"] = model.sample(hide_gripper_in(av, T, fovy, hide_gripper, decoys=hide_gripper_decoys,
-                                                                           generator=squares_gen), T, fovy,
-                                                           generator=hidden_gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
+        preds = {"av_resized": av_resized, "mean_train_ih": mean_ih.to(device).expand_as(ih)}
+        with torch.autocast(device.type, dtype=amp_dtype or torch.bfloat16, enabled=amp_dtype is not None):
+            preds["nvs"] = model.sample(av, T, fovy, generator=gen, out_hw=tuple(ih.shape[-2:]), **sample_kw)
+            if hide_gripper is not None:
+                hidden = hide_gripper_in(av, T, fovy, hide_gripper, decoys=hide_gripper_decoys, generator=squares_gen)
+                preds["nvs_gripper_hidden"] = model.sample(hidden, T, fovy, generator=hidden_gen,
+                                                           out_hw=tuple(ih.shape[-2:]), **sample_kw)
         for m, pred in preds.items():
             scores = image_metrics(pred, ih, mask)
             if lpips_fn is not None:

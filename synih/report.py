@@ -129,10 +129,31 @@ def _cells(results: list[dict]) -> tuple[dict[tuple[str, str], dict], list[str]]
     return cells, sorted(order, key=order.get)
 
 
+GAIN_MIN = 0.10  # the in-hand view's smallest gain a recovery share is given for: below it, noise over noise
+
+
+def direct_recovery(results: list[dict]) -> dict[str, float | None]:
+    """task -> the share of the in-hand view's gain that acting on the synthesized view from the
+    first step keeps, ``(AV+Syn-IH direct - AV) / (AV+GT-IH - AV)`` (1: all of it, negative:
+    worse than the agent view alone); None where that gain is under ``GAIN_MIN``. Only tasks with
+    all three in-hand sources (none, render, nvs) appear; the last run of a source wins."""
+    means: dict[str, dict[str, float]] = {}
+    for r in results:
+        means.setdefault(r["task"], {})[r.get("in_hand_source")] = r["success_rate_mean"]
+    out = {}
+    for task, m in means.items():
+        if {"none", "render", "nvs"} <= m.keys():
+            gain = m["render"] - m["none"]
+            out[task] = (m["nvs"] - m["none"]) / gain if round(gain, 6) >= GAIN_MIN else None
+    return out
+
+
 def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the results table (tasks x view configs, ``mean ± std`` success,
-    NVS metrics), as strings; shared by the Markdown table and the W&B table."""
+    the direct protocol's recovery of the in-hand gain where all three sources ran, NVS metrics),
+    as strings; shared by the Markdown table and the W&B table."""
     cells, labels = _cells(results)
+    recovery = direct_recovery(results)
     tasks = sorted({t for t, _ in cells})
     rows = []
     for t in tasks:
@@ -141,11 +162,14 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
             c = cells.get((t, lab))
             err = f" ({c['errors']} err)" if c and c["errors"] else ""
             row.append("–" if c is None else f"{c['mean']:.2f} ± {c['std']:.2f}{err}")
+        if recovery:
+            share = recovery.get(t)
+            row.append("–" if share is None else f"{share:.0%}")
         nvs = next((cells[(t, lab)]["nvs"] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
         row.append(f"{nvs['psnr']:.2f} dB / {nvs['ssim']:.3f}" if nvs else "–")
         row.append(f"{nvs['ms_per_frame']:.1f}" if nvs and "ms_per_frame" in nvs else "–")
         rows.append(row)
-    return ["task", *labels, "NVS PSNR / SSIM", "NVS ms/frame"], rows
+    return ["task", *labels, *(["direct recovery"] if recovery else []), "NVS PSNR / SSIM", "NVS ms/frame"], rows
 
 
 def format_results(results: list[dict]) -> str:
@@ -157,6 +181,9 @@ def format_results(results: list[dict]) -> str:
     n = {(c["n"], c["repeats"]) for c in cells.values()}
     lines.append("")
     lines.append("success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sorted(n)))
+    if direct_recovery(results):
+        lines.append(f"direct recovery: (AV+Syn-IH direct - AV) / (AV+GT-IH - AV), the share of the in-hand view's "
+                     f"gain kept when acting on synthesized views; – where that gain is under {GAIN_MIN:.2f}")
     if any(c["errors"] for c in cells.values()):
         lines.append("(N err): trials whose eval worker kept crashing, left out of the rate (see results.json errors)")
     return "\n".join(lines)

@@ -106,8 +106,9 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
                                                        label=label, **kw))
     main([str(tmp_path)])
     table = (tmp_path / "results.md").read_text()
-    assert "| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | NVS PSNR / SSIM | NVS ms/frame |" in table
-    assert "| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 21.00 dB / 0.800 | 5.0 |" in table
+    assert ("| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | direct recovery | NVS PSNR / SSIM "
+            "| NVS ms/frame |") in table
+    assert "| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | 21.00 dB / 0.800 | 5.0 |" in table
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].startswith("task,config") and len(rows) == 5
     assert (tmp_path / "results.png").stat().st_size > 1000
@@ -135,9 +136,33 @@ def test_published_results_regenerate_the_table_from_the_committed_layout(tmp_pa
     assert len(loaded) == 3 and check_consistency(loaded) == []
     main([str(tmp_path / "cpu"), "--out", str(tmp_path / "report")])
     table = (tmp_path / "report" / "results.md").read_text()
-    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 21.00 dB / 0.800 | 5.0 |" in table
+    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | 21.00 dB / 0.800 | 5.0 |" in table
     with pytest.raises(FileNotFoundError, match="no results.json"):
         load_results(tmp_path / "report")
+
+
+def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_small_gains():
+    from synih.report import direct_recovery, format_results
+
+    seeds = [0, 1]
+
+    def task(name, av, gtih, synih):
+        return [build_results(name, "av", "fmp", seeds, np.array(av), in_hand_source="none"),
+                build_results(name, "av_gtih", "fmp", seeds, np.array(gtih), in_hand_source="render"),
+                build_results(name, "av_synih", "fmp", seeds, np.array(synih), av_only=np.array(av), in_hand_source="nvs",
+                              nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 5.0})]
+
+    results = (task("can", [[1, 0], [0, 0]], [[1, 1], [1, 1]], [[0, 0], [0, 0]])  # 0.25 -> 1.00, direct 0.00
+               + task("lift", [[1, 1], [1, 0]], [[1, 1], [1, 1]], [[1, 1], [1, 1]])  # gain 0.25: 100%
+               + task("stack", [[1, 1], [1, 1]], [[1, 1], [1, 1]], [[0, 0], [0, 0]]))  # no gain: no share
+    shares = direct_recovery(results)
+    assert shares["can"] == pytest.approx(-1 / 3) and shares["lift"] == pytest.approx(1.0) and shares["stack"] is None
+    table = format_results(results)
+    assert "| can | 0.25 ± 0.25 | 1.00 ± 0.00 | 0.00 ± 0.00 | 0.25 ± 0.25 | -33% |" in table
+    assert "| lift | 0.75 ± 0.25 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 100% |" in table
+    assert "| stack | 1.00 ± 0.00 | 1.00 ± 0.00 | 0.00 ± 0.00 | 1.00 ± 0.00 | – |" in table
+    assert direct_recovery(results[:2]) == {}  # no synthesized view: no column
+    assert "direct recovery" not in format_results(results[:2])
 
 
 def test_consistency_names_each_way_a_sweep_is_not_one_experiment():

@@ -181,7 +181,7 @@ def format_results(results: list[dict]) -> str:
     n = {(c["n"], c["repeats"]) for c in cells.values()}
     lines.append("")
     lines.append("success rate, mean ± std over repeats; " + ", ".join(f"{a} seeds x {b} repeats" for a, b in sorted(n)))
-    if direct_recovery(results):
+    if "direct recovery" in header:
         lines.append(f"direct recovery: (AV+Syn-IH direct - AV) / (AV+GT-IH - AV), the share of the in-hand view's "
                      f"gain kept when acting on synthesized views; – where that gain is under {GAIN_MIN:.2f}")
     if any(c["errors"] for c in cells.values()):

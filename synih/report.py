@@ -4,6 +4,7 @@
     python -m synih.report results/cpu                      # the committed <task>/<views>.json files
     python -m synih.report results/curves                   # learning curves (stage=curve) -> curves.md, curves.png
     python -m synih.report multirun/<stage=nvs sweep>       # synthesizers' held-out metrics -> nvs_metrics.md, .png
+    python -m synih.report results --arms cpu               # results/cpu and results/cpu-<arm>: arms_cpu.md, .png
 
 Rows are tasks, columns the view configs (AV, AV+GT-IH, AV+Syn-IH; for AV+Syn-IH also the
 paper's two-stage protocol), cells ``mean ± std`` of the success rate over repeats; trials that
@@ -203,6 +204,88 @@ def bar_chart(results: list[dict], path: Path) -> None:
     cells, labels = _cells(results)
     tasks = sorted({t for t, _ in cells})
     grouped_bars(tasks, labels, {k: (c["mean"], c["std"]) for k, c in cells.items()}, path)
+
+
+def load_arms(root: str | Path, profile: str) -> dict[str, list[dict]]:
+    """arm -> its results, from the committed layout: ``root/<profile>/`` is the default arm,
+    each ``root/<profile>-<arm>/`` one beyond it (folders without a synthesized-view result, such
+    as a longer-trained policy's, are skipped)."""
+    arms = {}
+    for folder in sorted(Path(root).glob(f"{profile}*")):
+        name = "default" if folder.name == profile else folder.name.removeprefix(f"{profile}-")
+        if folder.is_dir() and (folder.name == profile or folder.name.startswith(f"{profile}-")):
+            results = load_results(folder) if any(folder.rglob("*.json")) else []
+            if any(r.get("in_hand_source") == "nvs" for r in results):
+                arms[name] = results
+    if "default" not in arms:
+        raise FileNotFoundError(f"{Path(root) / profile}: no synthesized-view results of the default arm")
+    return arms
+
+
+def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
+    """One row per (task, arm) with a synthesized-view result: the AV-only success (the arm's
+    two-stage AV-only trials), AV+GT-IH of the default arm (the gap every arm is measured
+    against) and of the arm's own policy where it has one, direct and two-stage success, the
+    direct recovery ``(direct - AV) / (AV+GT-IH - AV)`` (None under ``GAIN_MIN``), and the
+    synthesizer's held-out PSNR (whole frame, varying pixels)."""
+    def by_source(results):
+        return {(r["task"], r.get("in_hand_source")): r for r in results}
+
+    default = by_source(arms["default"])
+    rows = []
+    for arm, results in arms.items():
+        own = by_source(results)
+        for (task, source), r in sorted(own.items()):
+            if source != "nvs":
+                continue
+            av = r["protocols"]["two_stage"]["av_only"]["success_rate_mean"]
+            gt = default.get((task, "render"))
+            gt_mean = gt["success_rate_mean"] if gt else None
+            gain = None if gt_mean is None else gt_mean - av
+            own_gt = own.get((task, "render")) if arm != "default" else None
+            nvs = r.get("nvs") or {}
+            rows.append({"task": task, "arm": arm, "av": av, "gtih": gt_mean,
+                         "own_gtih": own_gt["success_rate_mean"] if own_gt else None,
+                         "direct": (r["success_rate_mean"], r["success_rate_std"]),
+                         "two_stage": r["protocols"]["two_stage"]["success_rate_mean"],
+                         "recovery": (r["success_rate_mean"] - av) / gain if gain is not None
+                         and round(gain, 6) >= GAIN_MIN else None,
+                         "psnr": nvs.get("psnr"), "psnr_mask": nvs.get("psnr_mask"),
+                         "trials": (len(r["seeds"]), r.get("repeats") or len(r["success"][0]))})
+    return sorted(rows, key=lambda row: (row["task"], row["arm"] != "default", row["arm"]))
+
+
+def arms_table(rows: list[dict]) -> str:
+    """Markdown: tasks x arms, direct and two-stage success, the direct recovery, NVS PSNR."""
+    def f(x, fmt="{:.2f}"):
+        return "–" if x is None else fmt.format(x)
+
+    lines = ["| task | arm | AV | AV+GT-IH | own policy, real IH | direct | two-stage | direct recovery "
+             "| NVS PSNR dB | varying pixels dB |", "|" + "---|" * 10]
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['arm']} | {f(r['av'])} | {f(r['gtih'])} | {f(r['own_gtih'])} | "
+                     f"{_pm(*r['direct'])} | {f(r['two_stage'])} | {f(r['recovery'], '{:.0%}')} | "
+                     f"{f(r['psnr'])} | {f(r['psnr_mask'])} |")
+    trials = sorted({r["trials"] for r in rows})
+    lines += ["", "success rate over " + ", ".join(f"{a} seeds x {b} repeats" for a, b in trials)
+              + "; AV: the arm's two-stage AV-only trials; AV+GT-IH: the default arm's dual-view policy on the real "
+              "in-hand view; own policy, real IH: the arm's own dual-view policy where it trained one",
+              f"direct recovery: (direct - AV) / (AV+GT-IH - AV); – where that gain is under {GAIN_MIN:.2f}"]
+    return "\n".join(lines)
+
+
+def arms_chart(rows: list[dict], path: Path) -> None:
+    """Grouped bars per task: AV, AV+GT-IH, then each arm's direct success (±1 std)."""
+    tasks = sorted({r["task"] for r in rows})
+    arms = list(dict.fromkeys(r["arm"] for r in rows))
+    values = {}
+    for r in rows:
+        values[(r["task"], "AV")] = (r["av"], 0.0)
+        if r["gtih"] is not None:
+            values[(r["task"], "AV+GT-IH")] = (r["gtih"], 0.0)
+        values[(r["task"], f"direct: {r['arm']}")] = r["direct"]
+    grouped_bars(tasks, ["AV", "AV+GT-IH", *(f"direct: {a}" for a in arms)], values, path,
+                 title="acting on synthesized in-hand views from the first step, per arm")
 
 
 def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, str], tuple[float, float]],
@@ -483,8 +566,19 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root", help="a run or multirun directory holding results.json files")
     ap.add_argument("--out", default=None, help="output directory (default: root)")
+    ap.add_argument("--arms", metavar="PROFILE", default=None,
+                    help="root is a committed results/ folder: compare the arms of PROFILE (PROFILE/ and "
+                         "PROFILE-<arm>/) -> arms_PROFILE.md, arms_PROFILE.png")
     args = ap.parse_args(argv)
     out = Path(args.out or args.root)
+    if args.arms:
+        rows = arm_rows(load_arms(args.root, args.arms))
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(out / f"arms_{args.arms}.md", arms_table(rows) + "\n")
+        arms_chart(rows, out / f"arms_{args.arms}.png")
+        print(arms_table(rows))
+        print(f"wrote {out / f'arms_{args.arms}.md'}, {out / f'arms_{args.arms}.png'}")
+        return
     synthesizers, curves = load_nvs_metrics(args.root), load_curves(args.root)
     for records, name, table_fn, plot_fn in ((synthesizers, "nvs_metrics", nvs_metrics_table, nvs_demos_plot),
                                              (curves, "curves", curve_table, curve_plot)):

@@ -165,6 +165,29 @@ def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_sma
     assert "direct recovery" not in format_results(results[:2])
 
 
+def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
+    from synih.report import main, publish
+
+    seeds = [0, 1]
+    av = np.array([[1, 0], [0, 0]])  # 0.25; the default arm's AV+GT-IH 0.75: a gain of 0.50
+    for r in _sweep_results():
+        publish(r, tmp_path, "cpu")
+    cotrain = [build_results("can", "av_gtih", "fmp", seeds, np.array([[1, 1], [1, 1]]), in_hand_source="render"),
+               build_results("can", "av_synih", "fmp", seeds, np.array([[1, 1], [1, 0]]), av_only=av,
+                             in_hand_source="nvs", nvs={"psnr": 22.0, "psnr_mask": 19.5, "ssim": 0.8, "ms_per_frame": 5.0})]
+    for r in cotrain:
+        publish(r, tmp_path, "cpu", arm="cotrain")
+    publish(build_results("can", "av_gtih", "fmp", seeds, av, in_hand_source="render"), tmp_path, "cpu", arm="long")
+    main([str(tmp_path), "--arms", "cpu"])
+    table = (tmp_path / "arms_cpu.md").read_text()
+    assert "| can | default | 0.25 | 0.75 | – | 0.75 ± 0.25 | 0.75 | 100% | 21.00 | – |" in table
+    assert "| can | cotrain | 0.25 | 0.75 | 1.00 | 0.75 ± 0.25 | 0.75 | 100% | 22.00 | 19.50 |" in table
+    assert "long" not in table  # no synthesized-view result: not an arm of this comparison
+    assert (tmp_path / "arms_cpu.png").stat().st_size > 1000
+    with pytest.raises(FileNotFoundError, match="default arm"):
+        main([str(tmp_path), "--arms", "paper"])
+
+
 def test_consistency_names_each_way_a_sweep_is_not_one_experiment():
     from synih.report import check_consistency
 

@@ -238,13 +238,15 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
         for (task, source), r in sorted(own.items()):
             if source != "nvs":
                 continue
-            av = r["protocols"]["two_stage"]["av_only"]["success_rate_mean"]
+            av_only = r["protocols"]["two_stage"]["av_only"]
+            av = av_only["success_rate_mean"]
             gt = default.get((task, "render"))
             gt_mean = gt["success_rate_mean"] if gt else None
             gain = None if gt_mean is None else gt_mean - av
             own_gt = own.get((task, "render")) if arm != "default" else None
             nvs = r.get("nvs") or {}
-            rows.append({"task": task, "arm": arm, "av": av, "gtih": gt_mean,
+            rows.append({"task": task, "arm": arm, "av": av, "av_std": av_only["success_rate_std"], "gtih": gt_mean,
+                         "gtih_std": gt["success_rate_std"] if gt else None,
                          "own_gtih": own_gt["success_rate_mean"] if own_gt else None,
                          "direct": (r["success_rate_mean"], r["success_rate_std"]),
                          "two_stage": r["protocols"]["two_stage"]["success_rate_mean"],
@@ -280,9 +282,9 @@ def arms_chart(rows: list[dict], path: Path) -> None:
     arms = list(dict.fromkeys(r["arm"] for r in rows))
     values = {}
     for r in rows:
-        values[(r["task"], "AV")] = (r["av"], 0.0)
+        values[(r["task"], "AV")] = (r["av"], r["av_std"])
         if r["gtih"] is not None:
-            values[(r["task"], "AV+GT-IH")] = (r["gtih"], 0.0)
+            values[(r["task"], "AV+GT-IH")] = (r["gtih"], r["gtih_std"])
         values[(r["task"], f"direct: {r['arm']}")] = r["direct"]
     grouped_bars(tasks, ["AV", "AV+GT-IH", *(f"direct: {a}" for a in arms)], values, path,
                  title="acting on synthesized in-hand views from the first step, per arm")

@@ -141,12 +141,15 @@ def direct_recovery(results: list[dict]) -> dict[str, float | None]:
     means: dict[str, dict[str, float]] = {}
     for r in results:
         means.setdefault(r["task"], {})[r.get("in_hand_source")] = r["success_rate_mean"]
-    out = {}
-    for task, m in means.items():
-        if {"none", "render", "nvs"} <= m.keys():
-            gain = m["render"] - m["none"]
-            out[task] = (m["nvs"] - m["none"]) / gain if round(gain, 6) >= GAIN_MIN else None
-    return out
+    return {task: recovery_share(m["nvs"], m["none"], m["render"]) for task, m in means.items()
+            if {"none", "render", "nvs"} <= m.keys()}
+
+
+def recovery_share(direct: float, av: float, gtih: float) -> float | None:
+    """``(direct - av) / (gtih - av)``: the share of the in-hand view's gain kept; None where that
+    gain is under ``GAIN_MIN`` (noise over noise)."""
+    gain = gtih - av
+    return (direct - av) / gain if round(gain, 6) >= GAIN_MIN else None
 
 
 def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
@@ -211,12 +214,10 @@ def load_arms(root: str | Path, profile: str) -> dict[str, list[dict]]:
     each ``root/<profile>-<arm>/`` one beyond it (folders without a synthesized-view result, such
     as a longer-trained policy's, are skipped)."""
     arms = {}
-    for folder in sorted(Path(root).glob(f"{profile}*")):
-        name = "default" if folder.name == profile else folder.name.removeprefix(f"{profile}-")
-        if folder.is_dir() and (folder.name == profile or folder.name.startswith(f"{profile}-")):
-            results = load_results(folder) if any(folder.rglob("*.json")) else []
-            if any(r.get("in_hand_source") == "nvs" for r in results):
-                arms[name] = results
+    for folder in [Path(root) / profile, *sorted(Path(root).glob(f"{profile}-*/"))]:
+        results = load_results(folder) if folder.is_dir() and any(folder.rglob("*.json")) else []
+        if any(r.get("in_hand_source") == "nvs" for r in results):
+            arms["default" if folder.name == profile else folder.name.removeprefix(f"{profile}-")] = results
     if "default" not in arms:
         raise FileNotFoundError(f"{Path(root) / profile}: no synthesized-view results of the default arm")
     return arms
@@ -242,7 +243,6 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
             av = av_only["success_rate_mean"]
             gt = default.get((task, "render"))
             gt_mean = gt["success_rate_mean"] if gt else None
-            gain = None if gt_mean is None else gt_mean - av
             own_gt = own.get((task, "render")) if arm != "default" else None
             nvs = r.get("nvs") or {}
             rows.append({"task": task, "arm": arm, "av": av, "av_std": av_only["success_rate_std"], "gtih": gt_mean,
@@ -250,8 +250,7 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
                          "own_gtih": own_gt["success_rate_mean"] if own_gt else None,
                          "direct": (r["success_rate_mean"], r["success_rate_std"]),
                          "two_stage": r["protocols"]["two_stage"]["success_rate_mean"],
-                         "recovery": (r["success_rate_mean"] - av) / gain if gain is not None
-                         and round(gain, 6) >= GAIN_MIN else None,
+                         "recovery": None if gt is None else recovery_share(r["success_rate_mean"], av, gt_mean),
                          "psnr": nvs.get("psnr"), "psnr_mask": nvs.get("psnr_mask"),
                          "trials": (len(r["seeds"]), r.get("repeats") or len(r["success"][0]))})
     return sorted(rows, key=lambda row: (row["task"], row["arm"] != "default", row["arm"]))
@@ -575,10 +574,11 @@ def main(argv=None) -> None:
     out = Path(args.out or args.root)
     if args.arms:
         rows = arm_rows(load_arms(args.root, args.arms))
+        table = arms_table(rows)
         out.mkdir(parents=True, exist_ok=True)
-        write_text(out / f"arms_{args.arms}.md", arms_table(rows) + "\n")
+        write_text(out / f"arms_{args.arms}.md", table + "\n")
         arms_chart(rows, out / f"arms_{args.arms}.png")
-        print(arms_table(rows))
+        print(table)
         print(f"wrote {out / f'arms_{args.arms}.md'}, {out / f'arms_{args.arms}.png'}")
         return
     synthesizers, curves = load_nvs_metrics(args.root), load_curves(args.root)

@@ -1,5 +1,5 @@
 """Image helpers shared by import, evaluation, training and deployment: resizing, grids, PNG files,
-hiding the gripper in agent views."""
+hiding the gripper in agent views, cropping them around it."""
 
 from __future__ import annotations
 
@@ -86,6 +86,40 @@ def hide_gripper(av: torch.Tensor, T_av_ih: torch.Tensor, fovy: torch.Tensor, si
         centres = torch.cat([centres + shift, extra], 1)
     which = in_front if which is None else which.to(in_front.device) & in_front
     return hide_squares(av, centres, side, which)
+
+
+# The agent-view crop's centre, in the in-hand camera's frame (OpenCV, metres): 15 cm ahead of the
+# wrist camera and 4 cm below its axis, past the Panda's grip site (9.7 cm ahead, 5 cm below), so a
+# 0.36 m crop holds the hand, the fingers and what lies under them.
+CROP_CENTRE_IN_IH = (0.0, 0.04, 0.15)
+
+
+def crop_around_point(images: torch.Tensor, T_a_b: torch.Tensor, fovy: torch.Tensor, side_m: float, size: int,
+                      point=CROP_CENTRE_IN_IH) -> torch.Tensor:
+    """Square crops of camera a's ``images`` [B, 3, H, W] (any dtype; returned as float in the same
+    value range) around where ``point`` (metres, in camera b's frame) projects, ``side_m`` metres on
+    a side at that point's depth, resampled bilinearly to [B, 3, size, size]; outside the frame
+    reads as zeros, and so does a frame whose point lies behind camera a. ``T_a_b`` [B, 4, 4]
+    OpenCV (pose of b in a's frame), ``fovy`` [B] or [B, 1] radians of a. With a = the agent view
+    and b = the in-hand camera, the crop shows the gripper's surroundings at the agent view's full
+    resolution, wherever the arm is."""
+    from synih.geometry import project_point
+
+    if side_m <= 0 or size < 1:
+        raise ValueError(f"crop_around_point: side_m={side_m}, size={size}: expected side_m > 0 and size >= 1")
+    b, _, h, w = images.shape
+    T = T_a_b.to(torch.float32)
+    fov = fovy.to(torch.float32).reshape(-1)
+    xy, in_front = project_point(T, fov, (h, w), point)
+    depth = (T[:, :3, :3] @ torch.as_tensor(point, dtype=torch.float32, device=T.device) + T[:, :3, 3])[:, 2]
+    side_px = 0.5 * h / torch.tan(0.5 * fov) * side_m / depth.clamp_min(1e-3)  # pinhole: f * size / depth
+    theta = torch.zeros(b, 2, 3, device=T.device)  # output [-1, 1] -> input [-1, 1] (align_corners=False)
+    theta[:, 0, 0], theta[:, 1, 1] = side_px / w, side_px / h
+    theta[:, 0, 2], theta[:, 1, 2] = 2.0 * xy[:, 0] / w - 1.0, 2.0 * xy[:, 1] / h - 1.0
+    x = images.to(torch.float32)
+    grid = F.affine_grid(theta, (b, 3, size, size), align_corners=False)
+    out = F.grid_sample(x, grid.to(x.device), mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out * in_front.to(out.device, out.dtype)[:, None, None, None]
 
 
 def write_png(path: Path, image: np.ndarray) -> Path:

@@ -1,9 +1,12 @@
-"""Image helpers: the grey squares that hide the gripper in agent views."""
+"""Image helpers: the grey squares that hide the gripper in agent views, the crop around it."""
+
+import math
 
 import pytest
 import torch
 
-from synih.images import hide_squares
+from synih.geometry import project_point
+from synih.images import crop_around_point, hide_squares
 
 
 def test_hide_squares_fills_exactly_the_square_around_each_centre_of_the_chosen_frames():
@@ -31,3 +34,47 @@ def test_hide_squares_takes_several_squares_per_frame():
     centres = torch.tensor([[[1.0, 1.0], [7.0, 7.0]]])  # [B=1, K=2, 2]
     out = hide_squares(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), centres, side=2, fill=1)
     assert int(out[0, 0].sum()) == 8 and out[0, 0, 0, 0] == 1 and out[0, 0, 7, 7] == 1
+
+
+def _ramp_views(b=2, hw=(64, 80)):
+    """Agent views whose value at each pixel is its column index (channel 0) and row index (1)."""
+    h, w = hw
+    img = torch.zeros(b, 3, h, w)
+    img[:, 0] = torch.arange(w, dtype=torch.float32)[None, None, :]
+    img[:, 1] = torch.arange(h, dtype=torch.float32)[None, :, None]
+    return img
+
+
+def test_crop_around_point_is_centred_on_the_projection_and_scaled_by_depth():
+    """The crop samples a square of side_m metres at the point's depth around its projection:
+    on a ramp image every output pixel reads its own source coordinate."""
+    img = _ramp_views()
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[:, :3, 3] = torch.tensor([[0.05, -0.02, 0.6], [-0.1, 0.03, 1.2]])  # the second twice as deep
+    fovy = torch.full((2, 1), math.radians(45.0))
+    point, side_m, size = (0.0, 0.04, 0.15), 0.2, 16
+    crop = crop_around_point(img, T, fovy, side_m, size, point=point)
+    assert crop.shape == (2, 3, size, size)
+    xy, _ = project_point(T, fovy, (64, 80), point)
+    depth = T[:, 2, 3] + point[2]
+    f = 32.0 / math.tan(math.radians(22.5))
+    for i in range(2):
+        side_px = float(f * side_m / depth[i])
+        u = xy[i, 0] - side_px / 2 + (torch.arange(size) + 0.5) * side_px / size  # continuous x of each column
+        v = xy[i, 1] - side_px / 2 + (torch.arange(size) + 0.5) * side_px / size
+        torch.testing.assert_close(crop[i, 0, size // 2], u - 0.5, atol=1e-3, rtol=0)  # pixel i's centre is i + 0.5
+        torch.testing.assert_close(crop[i, 1, :, size // 2], v - 0.5, atol=1e-3, rtol=0)
+    spans = crop[:, 0, size // 2, -1] - crop[:, 0, size // 2, 0]
+    torch.testing.assert_close(spans[0] / spans[1], depth[1] / depth[0])  # twice as deep: half the pixels
+
+
+def test_crop_around_point_is_zero_outside_the_frame_and_behind_the_camera():
+    img = torch.full((2, 3, 32, 32), 200, dtype=torch.uint8)
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[0, :3, 3] = torch.tensor([0.0, 0.0, -1.0])  # the point is 0.85 m behind the agent view
+    T[1, :3, 3] = torch.tensor([0.2, 0.0, 0.5])  # right of centre: the crop's right third leaves the frame
+    crop = crop_around_point(img, T, torch.full((2,), math.radians(45.0)), 0.5, 8, point=(0.0, 0.0, 0.15))
+    assert crop.dtype == torch.float32 and crop[0].abs().sum() == 0
+    assert crop[1, :, :, 0].min() > 150 and crop[1, :, :, -1].max() == 0
+    with pytest.raises(ValueError, match="side_m=0"):
+        crop_around_point(img, T, torch.full((2,), 0.8), 0.0, 8)

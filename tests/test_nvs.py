@@ -433,6 +433,51 @@ def test_plucker_map_is_six_learned_input_channels_absent_for_image_only():
         NVSConfig(pose_map="rays")
 
 
+def _facing_batch(b=2, hw=(40, 48), seed=0):
+    """_batch with the in-hand camera 0.5-0.8 m in front of the agent view, so the crop lands in frame."""
+    av, ih, T, fovy = _batch(b, hw, seed)
+    T[:, :3, 3] = T[:, :3, 3] * 0.2 + torch.tensor([0.0, 0.0, 0.6])
+    return av, ih, T, fovy
+
+
+def test_av_crop_is_more_learned_input_channels_dropped_with_c_concat():
+    """av_crop: the agent view cropped around the gripper enters the UNet as c_lat more channels,
+    changes its output, is learned, is zeroed with c_concat (dropout, the unconditional branch)
+    and for pose_only / image_only; a condition without it is refused."""
+    model = _tiny(av_crop=0.3).eval()
+    c_lat = model.config.latent_shape[0]
+    assert model.unet.config.in_channels == 3 * c_lat
+    av, ih, T, fovy = _facing_batch(2)
+    av2 = av.clone()
+    av2[..., 20:, :] = 0  # the bottom half differs: the crop sees it, c_concat too
+    x, t = torch.randn(2, 4, 16, 16), torch.tensor([100, 800])
+    with torch.no_grad():
+        cond = model.encode_condition(av, T, fovy)
+        assert cond.crop.shape == cond.concat.shape and cond.crop.abs().sum() > 0
+        shifted = model.encode_condition(av, T @ _shift(0.05), fovy)  # the gripper moved: the crop moved
+        assert not torch.allclose(shifted.crop, cond.crop)
+        torch.testing.assert_close(shifted.concat, cond.concat)
+        swapped = type(cond)(cond.token, cond.concat, crop=model.encode_condition(av2, T, fovy).crop)
+        assert not torch.allclose(model.denoise(x, t, cond), model.denoise(x, t, swapped))
+        assert cond.unconditional().crop.abs().sum() == 0
+        dropped = model.encode_condition(av, T, fovy, drop_concat=torch.tensor([True, False])).crop
+        assert dropped[0].abs().sum() == 0 and torch.equal(dropped[1], cond.crop[1])
+        for condition in ("pose_only", "image_only"):
+            assert _tiny(av_crop=0.3, condition=condition).encode_condition(av, T, fovy).crop.abs().sum() == 0
+        with pytest.raises(ValueError, match="agent-view crop"):
+            model.denoise(x, t, type(cond)(cond.token, cond.concat))
+    model.training_loss(av, ih, T, fovy, generator=torch.Generator().manual_seed(0)).backward()
+    assert model.unet.conv_in.weight.grad[:, -c_lat:].abs().sum() > 0
+    with pytest.raises(ValueError, match="av_crop=-0.1"):
+        NVSConfig(av_crop=-0.1)
+
+
+def _shift(dx: float) -> torch.Tensor:
+    T = torch.eye(4)
+    T[0, 3] = dx
+    return T
+
+
 def test_guidance_one_equals_conditional_and_uncond_branch_is_zeroed():
     model = _tiny().eval()
     av, _, T, fovy = _batch()

@@ -13,6 +13,12 @@ in-hand latent in one pass (no sampler, no guidance). ``condition`` ablates the 
 ``pose_only`` blanks the agent view (zeros in [-1, 1]) before the image encoder and c_concat,
 ``image_only`` zeroes the pose encoding — in training and sampling alike.
 
+``av_crop`` > 0 adds a second condition image beside c_concat: the agent view cropped around
+the gripper (a square of ``av_crop`` metres where the in-hand camera's working point projects,
+:func:`synih.images.crop_around_point`), taken from the camera-resolution image and resized to
+the model's. The full frame at the model's resolution shows a small object as a few pixels; the
+crop shows whether it is on the table, under the fingers or held, wherever the arm is.
+
 Tensor conventions at the boundary (``NVSModel.training_loss`` / ``sample`` / ``NVSModule``):
 images uint8 [B, 3, H, W] at camera resolution (resized to the model's resolution inside),
 T_av_ih float [B, 4, 4] camera-to-camera pose in OpenCV axes (synih.keys.T_AV_IH), fovy [B] or
@@ -36,6 +42,7 @@ from torch import nn
 
 from synih import keys
 from synih.geometry import plucker_rays, zeronvs_pose_encoding
+from synih.images import crop_around_point
 from synih.modules.image_encoder import CLIPImageEncoder
 
 POSE_DIM = 19  # ZeroNVS "7dof_quantile_scale": 16 pose entries + fov, sin fov, cos fov
@@ -88,6 +95,7 @@ class NVSConfig:
     pose_scale: float = 0.7  # ZeroNVS's precomputed_scale at inference
     pose_embedding: bool = False  # also add a projection of the pose to the UNet's time embedding (every block)
     pose_map: Literal["none", "plucker"] = "none"  # "plucker": the target camera's per-pixel rays as 6 input channels
+    av_crop: float = 0.0  # > 0: the agent view cropped around the gripper (this side, metres) as more input channels
     # what the model learns and from which inputs
     objective: Literal["diffusion", "regression"] = "diffusion"
     regression_loss: Literal["l1", "mse"] = "l1"
@@ -134,6 +142,8 @@ class NVSConfig:
             bad(f"condition={self.condition!r}, expected one of {CONDITIONS}")
         if self.pose_map not in POSE_MAPS:
             bad(f"pose_map={self.pose_map!r}, expected one of {POSE_MAPS}")
+        if not (isinstance(self.av_crop, (int, float)) and 0.0 <= self.av_crop <= 2.0):
+            bad(f"av_crop={self.av_crop!r}, expected the crop's side in metres in [0, 2] (0: no crop)")
         if self.prediction_type not in PREDICTION_TYPES:
             bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
@@ -199,24 +209,27 @@ PRESETS: dict[str, dict] = {
 @dataclass
 class Condition:
     """Conditioning of one batch: the cross-attention token [B, 1, D], c_concat [B, C, h, w],
-    with ``pose_embedding`` the pose encoding [B, 19] added to the time embedding, and with
-    ``pose_map="plucker"`` the target camera's ray map [B, 6, h, w] (UNet input channels)."""
+    with ``pose_embedding`` the pose encoding [B, 19] added to the time embedding, with
+    ``pose_map="plucker"`` the target camera's ray map [B, 6, h, w], and with ``av_crop`` the
+    latent of the agent view's crop around the gripper [B, C, h, w] (both UNet input channels)."""
 
     token: torch.Tensor
     concat: torch.Tensor
     pose: torch.Tensor | None = None
     rays: torch.Tensor | None = None
+    crop: torch.Tensor | None = None
 
     def unconditional(self) -> "Condition":
-        """ZeroNVS's unconditional branch: token, c_concat (and pose, rays) zeroed."""
+        """ZeroNVS's unconditional branch: token, c_concat (and pose, rays, crop) zeroed."""
         zero = lambda x: None if x is None else torch.zeros_like(x)  # noqa: E731
-        return Condition(zero(self.token), zero(self.concat), zero(self.pose), zero(self.rays))
+        return Condition(zero(self.token), zero(self.concat), zero(self.pose), zero(self.rays), zero(self.crop))
 
     @staticmethod
     def cat(a: "Condition", b: "Condition") -> "Condition":
         """Two conditions as one batch (the CFG pair)."""
         both = lambda x, y: None if x is None else torch.cat([x, y])  # noqa: E731
-        return Condition(both(a.token, b.token), both(a.concat, b.concat), both(a.pose, b.pose), both(a.rays, b.rays))
+        return Condition(both(a.token, b.token), both(a.concat, b.concat), both(a.pose, b.pose), both(a.rays, b.rays),
+                         both(a.crop, b.crop))
 
 
 def _check_images(x: torch.Tensor, name: str) -> None:
@@ -295,7 +308,8 @@ class NVSModel(nn.Module):
         up = tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(config.unet_attention))
         self.unet = UNet2DConditionModel(
             sample_size=config.latent_shape[1],
-            in_channels=2 * c_lat + (RAY_CHANNELS if config.pose_map == "plucker" else 0),  # noisy latent + c_concat (+ rays)
+            # noisy latent + c_concat (+ rays) (+ the agent view's crop)
+            in_channels=2 * c_lat + (RAY_CHANNELS if config.pose_map == "plucker" else 0) + (c_lat if config.av_crop else 0),
             out_channels=c_lat,
             down_block_types=down,
             up_block_types=up,
@@ -391,6 +405,16 @@ class NVSModel(nn.Module):
         concat = self.encode_latent(x, "mode")
         if drop_concat is not None:
             concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
+        crop = None
+        if self.config.av_crop:  # dropped with c_concat; zero where the agent view or the pose (its place) is removed
+            s = self.config.image_size
+            with torch.autocast(T_av_ih.device.type, enabled=False):
+                crop = crop_around_point(av_image.float() / 255.0, T_av_ih.float(), fovy.float(), self.config.av_crop, s)
+            crop = self.encode_latent((crop * 2.0 - 1.0).to(x.dtype), "mode")
+            if self.config.condition != "full":
+                crop = torch.zeros_like(crop)
+            if drop_concat is not None:
+                crop = torch.where(drop_concat[:, None, None, None], torch.zeros_like(crop), crop)
         rays = None
         if self.config.pose_map == "plucker":  # the pose as a map: dropped with the embedding, zero for image_only
             with torch.autocast(T_av_ih.device.type, enabled=False):  # geometry in fp32 under bf16 autocast
@@ -400,10 +424,10 @@ class NVSModel(nn.Module):
             if drop_embedding is not None:
                 rays = torch.where(drop_embedding[:, None, None, None], torch.zeros_like(rays), rays)
         if not self.config.pose_embedding:
-            return Condition(token, concat, rays=rays)
+            return Condition(token, concat, rays=rays, crop=crop)
         if drop_embedding is not None:  # the time-embedding pose is part of the dropped embedding
             pose = torch.where(drop_embedding[:, None], torch.zeros_like(pose), pose)
-        return Condition(token, concat, pose, rays)
+        return Condition(token, concat, pose, rays, crop)
 
     def denoise(self, x_t: torch.Tensor, t: torch.Tensor, cond: Condition) -> torch.Tensor:
         """One UNet call on cat(x_t, c_concat): the raw prediction (eps / v / x0 per config)."""
@@ -418,7 +442,10 @@ class NVSModel(nn.Module):
         if (self.config.pose_map == "plucker") != (cond.rays is not None):
             raise ValueError(f"denoise: the model's pose_map is {self.config.pose_map!r} but the Condition "
                              f"{'has no' if cond.rays is None else 'has a'} ray map; build it with encode_condition")
-        inputs = [x_t, cond.concat] + ([] if cond.rays is None else [cond.rays])
+        if bool(self.config.av_crop) != (cond.crop is not None):
+            raise ValueError(f"denoise: the model's av_crop is {self.config.av_crop} but the Condition "
+                             f"{'has no' if cond.crop is None else 'has an'} agent-view crop; build it with encode_condition")
+        inputs = [x_t, cond.concat] + [c for c in (cond.rays, cond.crop) if c is not None]
         return self.unet(torch.cat(inputs, dim=1), t, encoder_hidden_states=cond.token,
                          class_labels=cond.pose if self.config.pose_embedding else None).sample
 

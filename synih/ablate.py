@@ -3,8 +3,8 @@
     python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
 
 Run from the synih checkout: ``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` of the
-current directory (calibration, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_resolution, crop, backbone,
-pretrained_vs_finetuned)::
+current directory (calibration, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_gripper_crop, nvs_resolution,
+crop, backbone, pretrained_vs_finetuned)::
 
     title: what the sweep asks
     views: [av, av_gtih, av_synih]    # every variant runs under each of these view configs

@@ -417,6 +417,9 @@ class NVSModel(nn.Module):
                 crop = torch.where(drop_concat[:, None, None, None], torch.zeros_like(crop), crop)
         rays = None
         if self.config.pose_map == "plucker":  # the pose as a map: dropped with the embedding, zero for image_only
+            # The rays are drawn with the agent view's fovy, the one both views share in ZeroNVS's
+            # conditioning; robosuite's wrist camera is wider (75 vs 45 deg), so the map is the pose's
+            # rays at the wrong field of view: still a one-to-one function of T_AV->IH, not its true rays.
             with torch.autocast(T_av_ih.device.type, enabled=False):  # geometry in fp32 under bf16 autocast
                 rays = plucker_rays(T_av_ih.float(), fovy.float(), concat.shape[-2:]).to(concat.dtype)
             if self.config.condition == "image_only":

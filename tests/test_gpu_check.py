@@ -16,7 +16,8 @@ def _gpu_check():
 @pytest.mark.slow
 def test_reduced_check_measures_every_section_and_names_the_card(tmp_path, capsys):
     out = tmp_path / "gpu_check.json"
-    result = _gpu_check().main(["--reduced", "--device", "cpu", "--out", str(out)])
+    # the smoke pipeline's ceiling is for a hung run, not a time limit: a busy machine takes minutes
+    result = _gpu_check().main(["--reduced", "--device", "cpu", "--out", str(out), "--pipeline-timeout", "1800"])
     printed = capsys.readouterr().out
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["card"].startswith("CPU") and f"GPU check on {result['card']}" in printed

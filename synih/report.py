@@ -275,18 +275,23 @@ def arms_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def arms_chart(rows: list[dict], path: Path) -> None:
-    """Grouped bars per task: AV, AV+GT-IH, then each arm's direct success (±1 std)."""
+def arms_bars(rows: list[dict]) -> tuple[list[str], list[str], dict[tuple[str, str], tuple[float, float]]]:
+    """(tasks, series, values) of the arms chart: per task the default arm's AV-only success (an
+    arm with retrained policies has its own, in the table) and AV+GT-IH, then each arm's direct."""
     tasks = sorted({r["task"] for r in rows})
     arms = list(dict.fromkeys(r["arm"] for r in rows))
     values = {}
-    for r in rows:
-        values[(r["task"], "AV")] = (r["av"], r["av_std"])
+    for r in sorted(rows, key=lambda row: row["arm"] != "default"):  # the default arm's AV first
+        values.setdefault((r["task"], "AV"), (r["av"], r["av_std"]))
         if r["gtih"] is not None:
             values[(r["task"], "AV+GT-IH")] = (r["gtih"], r["gtih_std"])
         values[(r["task"], f"direct: {r['arm']}")] = r["direct"]
-    grouped_bars(tasks, ["AV", "AV+GT-IH", *(f"direct: {a}" for a in arms)], values, path,
-                 title="acting on synthesized in-hand views from the first step, per arm")
+    return tasks, ["AV", "AV+GT-IH", *(f"direct: {a}" for a in arms)], values
+
+
+def arms_chart(rows: list[dict], path: Path) -> None:
+    """Grouped bars per task: AV, AV+GT-IH, then each arm's direct success (±1 std)."""
+    grouped_bars(*arms_bars(rows), path, title="acting on synthesized in-hand views from the first step, per arm")
 
 
 def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, str], tuple[float, float]],

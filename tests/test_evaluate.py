@@ -166,7 +166,7 @@ def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_sma
 
 
 def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
-    from synih.report import main, publish
+    from synih.report import arm_rows, arms_bars, load_arms, main, publish
 
     seeds = [0, 1]
     av = np.array([[1, 0], [0, 0]])  # 0.25; the default arm's AV+GT-IH 0.75: a gain of 0.50
@@ -183,6 +183,12 @@ def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
     assert "| can | default | 0.25 | 0.75 | – | 0.75 ± 0.25 | 0.75 | 100% | 21.00 | – |" in table
     assert "| can | cotrain | 0.25 | 0.75 | 1.00 | 0.75 ± 0.25 | 0.75 | 100% | 22.00 | 19.50 |" in table
     assert "long" not in table  # no synthesized-view result: not an arm of this comparison
+    retrained = build_results("can", "av_synih", "fmp", seeds, np.array([[1, 1], [1, 0]]), av_only=np.ones((2, 2), int),
+                              in_hand_source="nvs", nvs={"psnr": 22.0, "ssim": 0.8, "ms_per_frame": 5.0})
+    publish(retrained, tmp_path, "cpu", arm="retrained")  # its own AV-only policy: 1.00 in its row only
+    tasks, series, values = arms_bars(arm_rows(load_arms(tmp_path, "cpu")))
+    assert tasks == ["can"] and series[:2] == ["AV", "AV+GT-IH"] and "direct: retrained" in series
+    assert values[("can", "AV")] == (0.25, 0.25) and values[("can", "AV+GT-IH")][0] == 0.75
     assert (tmp_path / "arms_cpu.png").stat().st_size > 1000
     with pytest.raises(FileNotFoundError, match="default arm"):
         main([str(tmp_path), "--arms", "paper"])

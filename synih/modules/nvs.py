@@ -406,13 +406,13 @@ class NVSModel(nn.Module):
         if drop_concat is not None:
             concat = torch.where(drop_concat[:, None, None, None], torch.zeros_like(concat), concat)
         crop = None
-        if self.config.av_crop:  # dropped with c_concat; zero where the agent view or the pose (its place) is removed
-            s = self.config.image_size
+        if self.config.av_crop and self.config.condition != "full":  # no agent view, or no pose to place it
+            crop = torch.zeros_like(concat)
+        elif self.config.av_crop:  # dropped with c_concat
             with torch.autocast(T_av_ih.device.type, enabled=False):
-                crop = crop_around_point(av_image.float() / 255.0, T_av_ih.float(), fovy.float(), self.config.av_crop, s)
+                crop = crop_around_point(av_image.float() / 255.0, T_av_ih.float(), fovy.float(), self.config.av_crop,
+                                         self.config.image_size)
             crop = self.encode_latent((crop * 2.0 - 1.0).to(x.dtype), "mode")
-            if self.config.condition != "full":
-                crop = torch.zeros_like(crop)
             if drop_concat is not None:
                 crop = torch.where(drop_concat[:, None, None, None], torch.zeros_like(crop), crop)
         rays = None

@@ -187,6 +187,15 @@ def _drop_unused_hiding(train: dict) -> dict:
     return train
 
 
+def _model_spec(model: dict | None) -> dict:
+    """``nvs.model`` as it shapes the synthesizer: ``av_crop: 0`` (the full agent view alone) is
+    left out, so that model keeps the artifact key it had before the crop existed."""
+    model = dict(model or {})
+    if not model.get("av_crop"):
+        model.pop("av_crop", None)
+    return model
+
+
 def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
     out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
@@ -198,6 +207,8 @@ def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     if train.get("num_demos") is None:
         train.pop("num_demos", None)
     _drop_unused_hiding(train)
+    if isinstance(nvs.get("model"), dict):
+        nvs["model"] = _model_spec(nvs["model"])
     if train.get("finetune", "full") == "full":  # the LoRA settings do not shape a fully trained model
         for key in _LORA_KEYS:
             train.pop(key, None)
@@ -343,7 +354,7 @@ def stage_nvs_prior(cfg: DictConfig) -> Path:
     paths = {task: prior_demos(cfg, task) for task in tasks}
     nvs_cfg, trainer_cfg, train = prior_configs(cfg)
     spec = {"tasks": tasks, "data": {task: fingerprint(p) for task, p in paths.items()},
-            "model": {"preset": cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {})}, "train": train,
+            "model": {"preset": cfg.nvs.preset, **_model_spec(_plain(cfg.nvs.model))}, "train": train,
             "image_size": cfg.env.image_size, "seed": cfg.seed}
     art = Artifact(cfg.artifacts.root, "nvs_prior", spec)
     if art.done:

@@ -46,6 +46,23 @@ def test_demonstrations_are_extended_to_the_configured_number_and_a_larger_file_
         ensure_demos(cfg(1))
 
 
+def test_the_full_agent_view_synthesizer_keeps_the_artifact_key_it_had_before_the_crop():
+    """nvs=small reads the gripper crop by default; nvs.model.av_crop=0 (the full agent view
+    alone) hashes as a config without the key does, so its models are reused, not retrained."""
+    from hydra import compose, initialize_config_dir
+
+    from synih.artifacts import config_hash
+    from synih.pipeline import nvs_spec
+
+    def spec(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            return config_hash(nvs_spec(compose("config", overrides=list(overrides)), {"demos": "fp"}))
+
+    default, full_frame, absent = spec(), spec("nvs.model.av_crop=0"), spec("~nvs.model.av_crop")
+    assert full_frame == absent and default != full_frame
+    assert spec("nvs.model.av_crop=0.36") == default and spec("nvs.model.av_crop=0.3") != default
+
+
 @pytest.mark.slow
 def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     data = f"data.root={tmp_path / 'data'}"

@@ -6,6 +6,6 @@
 title: synthesizer with the agent view cropped around the gripper
 views: [av_synih]
 variants:
-  full_frame: []
-  crop0.36: [++nvs.model.av_crop=0.36]
+  full_frame: [nvs.model.av_crop=0]
+  crop0.36: []           # nvs=small's default
 grid: [full_frame, crop0.36]

@@ -1,5 +1,5 @@
-# Deterministic baseline synthesizer: the same network and conditioning as nvs=small
-# (agent-view image in c_concat + the CLIP-style token from image embedding and pose), trained with
+# Deterministic baseline synthesizer: the same network as nvs=small, conditioned on the full agent
+# view (in c_concat, no gripper crop) + the CLIP-style token from image embedding and pose, trained with
 # an L1 loss to output the in-hand image in one pass — no noise, no sampler, no guidance.
 name: regression
 preset: small

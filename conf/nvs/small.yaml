@@ -13,6 +13,9 @@ model:                   # NVSConfig overrides
   zero_terminal_snr: true
   num_inference_steps: 1
   guidance_scale: 1.0
+  av_crop: 0.36          # also read the camera-resolution agent view cropped around the gripper (a square this many
+                         # metres on a side, placed by T_AV->IH); 0: the full agent view alone. Can / Coffee, 2000
+                         # steps: 17.14 / 17.21 dB held out against 16.34 / 15.62, direct success 0.15 / 0.17 vs 0.00
   pose_embedding: false  # true: the pose also enters every UNet block via the time embedding (+0.16 dB at 400 steps)
 train:                   # NVSTrainerConfig
   num_steps: 3000         # the time budget (profile) ends training first on a CPU

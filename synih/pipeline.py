@@ -552,7 +552,9 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
     policy_dir = stage_policy(cfg)
     run = EvalRun(direct=None)
     if cfg.views.in_hand_source == "nvs":
-        run.nvs = nvs_offline_metrics(cfg, synthesizer_dir(cfg))
+        nvs_dir = synthesizer_dir(cfg)  # its metrics, and which synthesizer it is (a results file outlives its run)
+        run.nvs = {**nvs_offline_metrics(cfg, nvs_dir), "artifact": nvs_dir.parent.name,
+                   "model": {"preset": cfg.nvs.preset, **_model_spec(_plain(cfg.nvs.model))}}
         av_dir = stage_policy(cfg, av_only_cameras(cfg))
         run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     transform = in_hand_transform(cfg)

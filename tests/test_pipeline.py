@@ -80,6 +80,8 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     assert all(v in (0, 1) for r in res["success"] for v in r)
     assert 0.0 <= res["success_rate_mean"] <= 1.0 and res["success_rate_std"] >= 0.0
     assert {"psnr", "ssim", "ms_per_frame"} <= set(res["nvs"]) and res["nvs"]["ms_per_frame"] > 0
+    assert res["nvs"]["model"]["av_crop"] > 0  # the default synthesizer also reads the gripper crop
+    assert (tmp_path / "data" / "artifacts" / "nvs" / res["nvs"]["artifact"] / "nvs").is_dir()
     two = res["protocols"]["two_stage"]
     assert two["recoveries"] == sum(a == 0 and d == 1 for ra, rd in zip(two["av_only"]["success"], res["success"])
                                     for a, d in zip(ra, rd))

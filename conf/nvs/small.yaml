@@ -3,8 +3,8 @@
 # scratch on the task's demonstrations. Measured on Lift (2-core CPU, 9 min): x0-prediction with
 # zero terminal SNR learns fastest and 1 DDIM step gives the best held-out PSNR (19.3 dB vs
 # 17.9 dB for the mean in-hand image); epsilon prediction outputs noise at this budget. In the
-# pipeline, 400 steps (173 s) gave 19.2 dB and 60% direct success, the full 480 s budget 20.4 dB
-# and 87%.
+# pipeline (the full agent view alone, before av_crop), 400 steps (173 s) gave 19.2 dB and 60% direct
+# success, the full 480 s budget 20.4 dB and 87%.
 name: small
 preset: small
 model:                   # NVSConfig overrides

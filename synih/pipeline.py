@@ -196,6 +196,11 @@ def _model_spec(model: dict | None) -> dict:
     return model
 
 
+def model_record(cfg: DictConfig) -> dict:
+    """``nvs=``'s preset and model settings as they shape the synthesizer (:func:`_model_spec`)."""
+    return {"preset": cfg.nvs.preset, **_model_spec(_plain(cfg.nvs.model))}
+
+
 def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
     out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
@@ -354,7 +359,7 @@ def stage_nvs_prior(cfg: DictConfig) -> Path:
     paths = {task: prior_demos(cfg, task) for task in tasks}
     nvs_cfg, trainer_cfg, train = prior_configs(cfg)
     spec = {"tasks": tasks, "data": {task: fingerprint(p) for task, p in paths.items()},
-            "model": {"preset": cfg.nvs.preset, **_model_spec(_plain(cfg.nvs.model))}, "train": train,
+            "model": model_record(cfg), "train": train,
             "image_size": cfg.env.image_size, "seed": cfg.seed}
     art = Artifact(cfg.artifacts.root, "nvs_prior", spec)
     if art.done:
@@ -554,7 +559,7 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
     if cfg.views.in_hand_source == "nvs":
         nvs_dir = synthesizer_dir(cfg)  # its metrics, and which synthesizer it is (a results file outlives its run)
         run.nvs = {**nvs_offline_metrics(cfg, nvs_dir), "artifact": nvs_dir.parent.name,
-                   "model": {"preset": cfg.nvs.preset, **_model_spec(_plain(cfg.nvs.model))}}
+                   "model": model_record(cfg)}
         av_dir = stage_policy(cfg, av_only_cameras(cfg))
         run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     transform = in_hand_transform(cfg)

@@ -560,8 +560,6 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
         nvs_dir = synthesizer_dir(cfg)  # its metrics, and which synthesizer it is (a results file outlives its run)
         run.nvs = {**nvs_offline_metrics(cfg, nvs_dir), "artifact": nvs_dir.parent.name,
                    "model": model_record(cfg)}
-        av_dir = stage_policy(cfg, av_only_cameras(cfg))
-        run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     transform = in_hand_transform(cfg)
     t0 = time.time()
     run.direct = evaluate(cfg, policy_dir.parent.name, policy_dir, transform, f"eval {task} {views}", videos=True)
@@ -569,6 +567,11 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
     print(f"[eval] {views}: {cfg.eval.num_seeds} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if transform is not None and run.nvs is not None:
         run.nvs["ms_per_frame"] = transform.ms_per_frame()
+    if cfg.views.in_hand_source == "nvs":
+        # The two-stage protocol's first stage, after the direct trials: a sweep's `views=av` job
+        # may be running this very evaluation, and waiting on its cache lock first would idle.
+        av_dir = stage_policy(cfg, av_only_cameras(cfg))
+        run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     return run
 
 

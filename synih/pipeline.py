@@ -565,9 +565,8 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
     run.direct = evaluate(cfg, policy_dir.parent.name, policy_dir, transform, f"eval {task} {views}", videos=True)
     errored = f", {len(run.direct.errors)} trials errored (crashed workers)" if run.direct.errors else ""
     print(f"[eval] {views}: {cfg.eval.num_seeds} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
-    if transform is not None and run.nvs is not None:
+    if run.nvs is not None:  # a synthesized view: its timing, then the two-stage protocol's AV-only trials
         run.nvs["ms_per_frame"] = transform.ms_per_frame()
-    if cfg.views.in_hand_source == "nvs":
         # The two-stage protocol's first stage, after the direct trials: a sweep's `views=av` job
         # may be running this very evaluation, and waiting on its cache lock first would idle.
         av_dir = stage_policy(cfg, av_only_cameras(cfg))

@@ -285,11 +285,64 @@ def stage_nvs(cfg: DictConfig) -> Path:
         return art.dir / "nvs"
     nvs_cfg, trainer_cfg = nvs_configs(cfg)
 
-    train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs",
-                 lambda d, logger: train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger,
-                                             base_dir=base),
+    def train(d: Path, logger):
+        if trainer_cfg.lr_schedule in _CONSTANT_LR and trainer_cfg.time_budget_s is None:
+            continue_shorter_run(art, d)
+        return train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger, base_dir=base)
+
+    train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs", train,
                  f"[nvs] trained {cfg.nvs.name} on {cfg.task.name}")
     return art.dir / "nvs"
+
+
+# LR schedules whose value at a step does not depend on the run's length (after warm-up).
+_CONSTANT_LR = ("constant", "constant_with_warmup")
+
+
+def continue_shorter_run(art, run_dir: Path) -> Path | None:
+    """Seed ``run_dir`` (the new synthesizer ``art``, not begun) with the last checkpoint of the
+    longest built synthesizer whose spec is ``art``'s but for fewer ``nvs.train.num_steps``, so
+    training resumes there instead of at step 0; the source is recorded in
+    ``run_dir/continued_from.json``. Only for step-bounded runs on a constant LR schedule: there a
+    run of N steps is the first N steps of a longer one (up to the order of the batches after the
+    resume), so raising ``nvs.train.num_steps`` costs only the added steps. Returns the copied
+    checkpoint, or None where there is none to continue."""
+    import shutil
+
+    from synih.files import write_json
+    from synih.modules.checkpoint import step_checkpoints
+
+    if step_checkpoints(run_dir / "checkpoints"):
+        return None  # this run's own checkpoints come first (a resumed build)
+    steps = art.spec["nvs"]["train"]["num_steps"]
+    target = json.loads(json.dumps(art.spec, sort_keys=True, default=str))
+    best = None
+    for done in art.dir.parent.glob("*/DONE"):
+        other = json.loads((done.parent / "spec.json").read_text())
+        n = (other.get("nvs") or {}).get("train", {}).get("num_steps")
+        if not isinstance(n, int) or n >= steps or (best is not None and n <= best[0]):
+            continue
+        if {**other, "nvs": {**other["nvs"], "train": {**other["nvs"]["train"], "num_steps": steps}}} != target:
+            continue
+        last = step_checkpoints(done.parent / "checkpoints")
+        if last and last[-1].name == f"step_{n:08d}":  # the run's end (a step-bounded run ends at num_steps)
+            best = (n, last[-1])
+    if best is None:
+        return None
+    n, source = best
+    # its best model so far too (nvs/, lora/: kept if the added steps validate no better), the
+    # checkpoint last: a copy killed before it leaves nothing this function skips next time
+    for src, dest in [*((source.parent.parent / d, run_dir / d) for d in ("nvs", "lora")),
+                      (source, run_dir / "checkpoints" / source.name)]:
+        if src.is_dir():
+            partial = dest.with_name(dest.name + ".partial")  # renamed once whole: a killed copy is not used
+            shutil.rmtree(partial, ignore_errors=True)
+            shutil.copytree(src, partial)
+            shutil.rmtree(dest, ignore_errors=True)
+            partial.rename(dest)
+    write_json(run_dir / "continued_from.json", {"artifact": source.parent.parent.name, "step": n})
+    print(f"[nvs] continuing the {n}-step synthesizer {source.parent.parent} from its step {n}", flush=True)
+    return run_dir / "checkpoints" / source.name
 
 
 def frozen_nvs(cfg: DictConfig) -> Path:

@@ -1,6 +1,7 @@
 """NVS training and evaluation on a tiny real dataset the test collects once (3 Lift demos at 32 px):
-a training step lowers the loss, resume continues, the best validation model is kept, LoRA trains
-only its adapters (+ cc_projection), evaluate_nvs reports metrics, baselines and latency."""
+a training step lowers the loss, resume continues, a longer run of the same settings continues the
+shorter one, the best validation model is kept, LoRA trains only its adapters (+ cc_projection),
+evaluate_nvs reports metrics, baselines and latency."""
 
 from __future__ import annotations
 
@@ -274,3 +275,36 @@ def test_config_errors_are_clear(buffer, tmp_path):
         train_nvs(buffer, NVSConfig(**TINY), NVSTrainerConfig(**{**FAST, "val_split": "test"}), tmp_path)
     with pytest.raises(FileNotFoundError, match="base_dir"):
         train_nvs(buffer, None, NVSTrainerConfig(**FAST), tmp_path, base_dir=Path(tmp_path) / "absent")
+
+
+def test_a_longer_synthesizer_continues_the_shorter_run_of_its_settings(buffer, tmp_path):
+    """stage=nvs with more nvs.train.num_steps (constant LR schedule) resumes the built shorter run
+    of the same settings at its last step - the weights its own directory trained on to that
+    length gets; other settings, or a schedule that depends on the run's length, start at step 0."""
+    import shutil
+
+    from hydra import compose, initialize_config_dir
+
+    from synih.pipeline import nvs_configs, stage_nvs
+
+    def cfg(*overrides):  # the fixture's data root: profile=smoke's 3 demos, demo_2 held out
+        with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+            return compose("config", overrides=["profile=smoke", "profile_name=smoke", "logger=none",
+                                                f"data.root={Path(buffer.path).parents[1]}", "nvs.train.checkpoint_every=4",
+                                                "nvs.train.val_every=4", *overrides])
+
+    short = stage_nvs(cfg("nvs.train.num_steps=4")).parent
+    longer = stage_nvs(cfg("nvs.train.num_steps=8")).parent
+    assert json.loads((longer / "continued_from.json").read_text()) == {"artifact": short.name, "step": 4}
+    assert [p.name for p in sorted((longer / "checkpoints").iterdir())] == ["step_00000004", "step_00000008"]
+
+    resumed = tmp_path / "resumed"  # the short run's own directory, trained on to 8 steps
+    shutil.copytree(short, resumed)
+    train_nvs(buffer, *nvs_configs(cfg("nvs.train.num_steps=8")), resumed)
+    got, want = load_nvs(longer / "nvs").state_dict(), load_nvs(resumed / "nvs").state_dict()
+    assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in want)
+
+    stage_nvs(cfg("nvs.train.num_steps=4", "++nvs.train.lr_schedule=cosine"))
+    for other in ("nvs.train.batch_size=4", "++nvs.train.lr_schedule=cosine"):
+        fresh = stage_nvs(cfg("nvs.train.num_steps=8", other)).parent
+        assert fresh != longer and not (fresh / "continued_from.json").exists()

@@ -309,23 +309,28 @@ def continue_shorter_run(art, run_dir: Path) -> Path | None:
     checkpoint, or None where there is none to continue."""
     import shutil
 
+    from synih.artifacts import find
     from synih.files import write_json
-    from synih.modules.checkpoint import step_checkpoints
+    from synih.modules.checkpoint import step_checkpoints, step_dir
 
     if step_checkpoints(run_dir / "checkpoints"):
         return None  # this run's own checkpoints come first (a resumed build)
-    steps = art.spec["nvs"]["train"]["num_steps"]
     target = json.loads(json.dumps(art.spec, sort_keys=True, default=str))
+    steps = target["nvs"]["train"]["num_steps"]
+    try:  # the built synthesizers of the same task, data, image size and seed
+        candidates = find(art.dir.parents[1], art.kind, **{k: v for k, v in target.items() if k != "nvs"})
+    except FileNotFoundError:
+        return None
     best = None
-    for done in art.dir.parent.glob("*/DONE"):
-        other = json.loads((done.parent / "spec.json").read_text())
-        n = (other.get("nvs") or {}).get("train", {}).get("num_steps")
+    for d in candidates:
+        nvs = json.loads((d / "spec.json").read_text())["nvs"]
+        n = nvs.get("train", {}).get("num_steps")
         if not isinstance(n, int) or n >= steps or (best is not None and n <= best[0]):
             continue
-        if {**other, "nvs": {**other["nvs"], "train": {**other["nvs"]["train"], "num_steps": steps}}} != target:
+        if {**nvs, "train": {**nvs["train"], "num_steps": steps}} != target["nvs"]:
             continue
-        last = step_checkpoints(done.parent / "checkpoints")
-        if last and last[-1].name == f"step_{n:08d}":  # the run's end (a step-bounded run ends at num_steps)
+        last = step_checkpoints(d / "checkpoints")
+        if last and last[-1] == step_dir(d / "checkpoints", n):  # the run's end (a step-bounded run ends at num_steps)
             best = (n, last[-1])
     if best is None:
         return None

@@ -339,7 +339,7 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.images import image_grid, write_png
-    from synih.pipeline import demos_path, resolve_device, stage_nvs
+    from synih.pipeline import av_source_size, demos_path, nvs_buffer, resolve_device, stage_nvs
     from synih.transforms import SynthesisFactory
 
     synthesized = set(synthesized_views(ablation.views))
@@ -352,8 +352,12 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
             columns += [frames.get(keys.AV_IMAGE), frames.get(keys.IH_IMAGE)]
             inputs = frames.select(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
         sampler = OmegaConf.to_container(cfg.nvs.sampler, resolve=True) if cfg.nvs.get("sampler") else {}
-        synthesis = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device))()
-        columns.append(synthesis.module(inputs.clone()).get(keys.IH_IMAGE).cpu())
+        synthesis = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device),
+                                     out_hw=tuple(inputs.get(keys.AV_IMAGE).shape[-2:]))()
+        own = inputs.clone()
+        if av_source_size(cfg):  # this synthesizer reads the agent view rendered finer
+            own.set(keys.AV_IMAGE_NVS, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
+        columns.append(synthesis.module(own).get(keys.IH_IMAGE).cpu())
     return write_png(path, image_grid(columns))
 
 

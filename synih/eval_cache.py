@@ -11,7 +11,6 @@ worker kept dying) is not kept; delete the entry to run it again.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
@@ -27,7 +26,7 @@ TRIALS_FILE = "trials.json"
 def eval_spec(policy_id: str, env_config, seeds, repeats: int, max_steps: int) -> dict:
     """What an evaluation artifact's hash covers (``policy_id``: the policy artifact's hash, plus
     ``/step_XXXXXXXX`` for one of its step checkpoints)."""
-    return {"version": TRIAL_VERSION, "policy": str(policy_id), "env": dataclasses.asdict(env_config),
+    return {"version": TRIAL_VERSION, "policy": str(policy_id), "env": env_config.record(),
             "seeds": [int(s) for s in seeds], "repeats": int(repeats), "max_steps": int(max_steps)}
 
 

@@ -89,6 +89,20 @@ def error_records(errors, seeds: list[int], success: np.ndarray, what: str) -> l
     return records
 
 
+def closed_loop_synthesis(seeds: list[int], success: np.ndarray, psnr: dict) -> dict[str, Any] | None:
+    """How good the synthesized in-hand view was along the trials the policy drove (the recorded
+    ones, which also render the real view): per trial its success and mean PSNR (dB) over its
+    queries, and the mean over all their queries. A held-out score says how the synthesizer does
+    on demonstration states; this says how it does where the policy takes the robot. None
+    without scored trials. ``psnr``: ``Evaluation.synthesis_psnr``."""
+    if not psnr:
+        return None
+    row = {int(s): i for i, s in enumerate(seeds)}
+    trials = [{"seed": int(seed), "repeat": int(repeat), "success": int(success[row[int(seed)], int(repeat)]),
+               "queries": len(values), "psnr": float(np.mean(values))} for (seed, repeat), values in sorted(psnr.items())]
+    return {"psnr": float(np.mean([v for values in psnr.values() for v in values])), "trials": trials}
+
+
 def build_results(task: str, views: str, backbone: str, seeds: list[int], direct: np.ndarray,
                   av_only: np.ndarray | None = None, nvs: dict | None = None, errors=(), av_only_errors=(),
                   in_hand_source: str = "render", **extra) -> dict[str, Any]:

@@ -16,6 +16,9 @@ AV_IMAGE = ("pixels", AGENTVIEW)
 IH_IMAGE = ("pixels", EYE_IN_HAND)
 # The real in-hand image rendered for metrics/videos only in av_synih: never a policy input.
 IH_IMAGE_GT = ("pixels_gt", EYE_IN_HAND)
+# The agent view rendered a second time at the synthesizer's own input size
+# (EnvConfig.nvs_image_size = NVSConfig.av_source_size): never a policy input.
+AV_IMAGE_NVS = ("pixels_nvs", AGENTVIEW)
 
 # Proprioception (float32): eef position [3], eef quaternion xyzw [4], gripper qpos [2].
 EEF_POS = ("proprio", "eef_pos")

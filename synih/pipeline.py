@@ -144,6 +144,49 @@ def _buffer(cfg: DictConfig):
     return load_buffer(path), fingerprint(path)
 
 
+def av_source_size(cfg: DictConfig) -> int:
+    """``nvs.model.av_source_size``: the size of the agent view the synthesizer reads (0: the policy's)."""
+    return int((cfg.nvs.get("model") or {}).get("av_source_size") or 0)
+
+
+def rendered_demos(cfg: DictConfig, size: int) -> Path:
+    """The task's demonstrations re-rendered from their states at ``size`` px, ``demos.<size>px.hdf5``
+    beside ``demos.hdf5``: rendered once (jobs sharing ``data.root`` take turns) and again when
+    the demonstrations change (``<name>.source.json`` records which it was rendered from)."""
+    from synih.artifacts import file_lock
+    from synih.data.buffer import fingerprint
+    from synih.data.rerender import rerender
+    from synih.files import write_json
+
+    if cfg.task.get("env_name") is None:
+        raise ValueError(f"nvs.model.av_source_size={size}: task={cfg.task.name} is a recording, not a simulated task; "
+                         "its agent view cannot be rendered at another size")
+    src = ensure_demos(cfg)
+    path = src.with_name(f"{src.stem}.{size}px.hdf5")
+    record = path.with_name(path.name + ".source.json")
+    with file_lock(path.with_name(path.name + ".lock"), f"the rendering of {path}"):
+        want = fingerprint(src)
+        if path.exists() and record.exists() and json.loads(record.read_text()) == want:
+            return path
+        done = rerender(src, path, image_size=size, workers=max(1, int(cfg.collect.workers)))  # atomic (DemoWriter)
+        write_json(record, want)
+        print(f"[nvs] rendered {done['demos']} demonstrations at {size} px in {done['seconds']:.0f} s -> {path}")
+    return path
+
+
+def nvs_buffer(cfg: DictConfig):
+    """The synthesizer's frames and the demonstrations' fingerprint: the task's buffer, its agent
+    views taken from the demonstrations re-rendered at ``nvs.model.av_source_size`` where set
+    (:class:`synih.data.buffer.FinerAgentView`; the in-hand target stays the policy's)."""
+    buffer, fp = _buffer(cfg)
+    size = av_source_size(cfg)
+    if not size:
+        return buffer, fp
+    from synih.data.buffer import FinerAgentView, load_buffer
+
+    return FinerAgentView(buffer, load_buffer(rendered_demos(cfg, size))), fp
+
+
 def _logger(cfg: DictConfig, run_dir: Path, name: str, total_steps: int | None = None):
     from synih.logger import RunLogger
 
@@ -188,11 +231,13 @@ def _drop_unused_hiding(train: dict) -> dict:
 
 
 def _model_spec(model: dict | None) -> dict:
-    """``nvs.model`` as it shapes the synthesizer: ``av_crop: 0`` (the full agent view alone) is
-    left out, so that model keeps the artifact key it had before the crop existed."""
+    """``nvs.model`` as it shapes the synthesizer: ``av_crop: 0`` (the full agent view alone) and
+    ``av_source_size: 0`` (the policy's agent view) are left out, so those models keep the
+    artifact keys they had before the settings existed."""
     model = dict(model or {})
-    if not model.get("av_crop"):
-        model.pop("av_crop", None)
+    for key in ("av_crop", "av_source_size"):
+        if not model.get(key):
+            model.pop(key, None)
     return model
 
 
@@ -232,7 +277,7 @@ def stage_distill(cfg: DictConfig) -> Path:
     from synih.training.nvs_distill import DistillConfig, distill_nvs
 
     teacher_dir = stage_nvs(cfg)
-    buffer, fp = _buffer(cfg)
+    buffer, fp = nvs_buffer(cfg)
     distill_cfg = dataclass_from(DistillConfig, cfg.nvs.get("distill"), "nvs.distill",
                                  device=resolve_device(cfg.device), seed=int(cfg.seed))
     spec = {"teacher": str(teacher_dir), "data": fp, "distill": _plain(cfg.nvs.get("distill"))}
@@ -273,7 +318,7 @@ def stage_nvs(cfg: DictConfig) -> Path:
 
     if cfg.nvs.get("frozen"):  # the base synthesizer as it is (pretrained vs fine-tuned)
         return frozen_nvs(cfg)
-    buffer, fp = _buffer(cfg)
+    buffer, fp = nvs_buffer(cfg)
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
     spec = nvs_spec(cfg, fp)
     if pretrain_tasks(cfg):
@@ -414,6 +459,9 @@ def stage_nvs_prior(cfg: DictConfig) -> Path:
     from synih.training.nvs_trainer import train_nvs
 
     tasks = pretrain_tasks(cfg)
+    if av_source_size(cfg):
+        raise ValueError("nvs.pretrain.tasks with nvs.model.av_source_size: the prior trains on each task's demos.hdf5 "
+                         "at env.image_size; leave av_source_size at 0 for a prior")
     paths = {task: prior_demos(cfg, task) for task in tasks}
     nvs_cfg, trainer_cfg, train = prior_configs(cfg)
     spec = {"tasks": tasks, "data": {task: fingerprint(p) for task, p in paths.items()},
@@ -518,7 +566,7 @@ def stage_policy(cfg: DictConfig, cameras: tuple[str, ...] | None = None) -> Pat
 
         kw = {k: v for k, v in synthesis_kwargs(sampler).items() if k != "compile"}
         key = f"{synth['nvs']}-{config_hash({**sampler, 'noise': 'per_frame', 'calls': 'per_frame'})}"  # NVSModule's per-frame synthesis
-        synth_frames = synthesized_in_hand(buffer, nvs_dir, kw, key,
+        synth_frames = synthesized_in_hand(nvs_buffer(cfg)[0], nvs_dir, kw, key,
                                            device=resolve_device(cfg.device))
         print(f"[policy] {synth_frames.shape[0]} synthesized in-hand training frames from {nvs_dir}")
 
@@ -580,7 +628,8 @@ def in_hand_transform(cfg: DictConfig):
     if cfg.views.in_hand_source == "nvs":
         from synih.transforms import SynthesisFactory
 
-        transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device))
+        transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device),
+                                     out_hw=image_hw(cfg))
     return with_pose_noise(cfg, transform)
 
 
@@ -595,7 +644,10 @@ def evaluate(cfg: DictConfig, policy_id: str, policy, transform, label: str, vid
         kw.update(videos=int(cfg.eval.videos), video_dir=run_dir() / "videos")
     if transform is None:
         return evaluate_cached(cfg.artifacts.root, policy_id, policy, eval_env_config(cfg), **kw)
-    return evaluate_policy(policy, eval_env_config(cfg), in_hand_transform_factory=transform, **kw)
+    env_config = eval_env_config(cfg)
+    if cfg.views.in_hand_source == "nvs" and av_source_size(cfg):  # the synthesizer's finer agent view
+        env_config = dataclasses.replace(env_config, nvs_image_size=av_source_size(cfg))
+    return evaluate_policy(policy, env_config, in_hand_transform_factory=transform, **kw)
 
 
 @dataclasses.dataclass
@@ -625,6 +677,11 @@ def run_evaluations(cfg: DictConfig) -> EvalRun:
     print(f"[eval] {views}: {cfg.eval.num_seeds} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if run.nvs is not None:  # a synthesized view: its timing, then the two-stage protocol's AV-only trials
         run.nvs["ms_per_frame"] = transform.ms_per_frame()
+        from synih.evaluate import closed_loop_synthesis
+
+        closed = closed_loop_synthesis(eval_trials(cfg)["seeds"], run.direct.success, run.direct.synthesis_psnr)
+        if closed is not None:  # the recorded trials: the view along the states the policy reached
+            run.nvs["closed_loop"] = closed
         # The two-stage protocol's first stage, after the direct trials: a sweep's `views=av` job
         # may be running this very evaluation, and waiting on its cache lock first would idle.
         av_dir = stage_policy(cfg, av_only_cameras(cfg))
@@ -725,7 +782,7 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     from synih.nvs_eval import evaluate_nvs
     from synih.transforms import synthesis_kwargs
 
-    buffer = buffer if buffer is not None else _buffer(cfg)[0]
+    buffer = buffer if buffer is not None else nvs_buffer(cfg)[0]
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
@@ -755,7 +812,7 @@ def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
     folder of them (quality against the number of target demonstrations, per adaptation)."""
     from synih.files import write_json
 
-    buffer = _buffer(cfg)[0]
+    buffer = nvs_buffer(cfg)[0]
     metrics = nvs_offline_metrics(cfg, nvs_dir, buffer)
     available = 0 if cfg.nvs.get("frozen") else len(buffer.episodes("train"))  # a frozen base saw none
     record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,

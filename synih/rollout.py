@@ -244,6 +244,14 @@ def make_eval_env(
     return env
 
 
+class Recording(NamedTuple):
+    """What a recorded trial kept: its video frames (uint8 [H, W, 3] each) and, where the in-hand
+    view is synthesized, the PSNR (dB) of the view the policy read at each query against the real one."""
+
+    frames: list
+    psnr: list
+
+
 class TrialError(NamedTuple):
     """A trial that could not be run (its worker kept dying): never counted as a failure."""
 
@@ -258,12 +266,14 @@ class Evaluation:
 
     success: int64 masked array [num_seeds, repeats], 1/0 per trial, masked where the trial
     errored (``success.mean()`` and friends skip those); errors: one ``TrialError`` per masked
-    trial; videos: the mp4 files written.
+    trial; videos: the mp4 files written; synthesis_psnr: {(seed, repeat): [dB per query]} of the
+    recorded trials whose in-hand view was synthesized (the view against the real one).
     """
 
     success: np.ma.MaskedArray
     errors: list[TrialError]
     videos: list[Path]
+    synthesis_psnr: dict = dataclasses.field(default_factory=dict)
 
 
 class _Runner:
@@ -274,9 +284,9 @@ class _Runner:
     run rebuilds the env."""
 
     def __init__(self, policy, base_fn: Callable[[], EnvBase], in_hand_factory, workers: int, queries: int,
-                 panels: Sequence | None = None):
+                 panels: Sequence | None = None, score: tuple | None = None):
         self.policy, self.base_fn, self.in_hand_factory = policy, base_fn, in_hand_factory
-        self.workers, self.queries, self.panels = workers, queries, panels
+        self.workers, self.queries, self.panels, self.score = workers, queries, panels, score
         self.env, self.recorder, self._procs = None, None, []
         self.running: list[tuple[int, int]] = []  # the queue's trials in flight
 
@@ -294,8 +304,8 @@ class _Runner:
             base.start()
             self._procs = list(base._workers)  # the worker processes, to tell a crash from a bug
 
-    def run(self, batch: Sequence[tuple[int, int]]) -> tuple[list[bool], list[list[np.ndarray]]]:
-        """Success and recorded frames of each (seed, repeat) of ``batch`` (<= workers trials)."""
+    def run(self, batch: Sequence[tuple[int, int]]) -> tuple[list[bool], list["Recording"]]:
+        """Success and recording of each (seed, repeat) of ``batch`` (<= workers trials)."""
         if self.env is None:
             self._build()
         if self.workers == 1:
@@ -304,14 +314,17 @@ class _Runner:
         else:
             rows = [*batch, *[batch[0]] * (self.workers - len(batch))]
             ok = first_episode_success(run_batch(self.env, self.policy, rows, self.queries)).tolist()[: len(batch)]
-        frames = self.recorder.frames[: len(batch)] if self.recorder is not None else [[] for _ in batch]
-        return ok, frames
+        if self.recorder is None:
+            return ok, [Recording([], []) for _ in batch]
+        scores = self.recorder.query_psnr(*self.score) if self.score else [[] for _ in batch]
+        return ok, [Recording(f, p) for f, p in zip(self.recorder.frames[: len(batch)], scores)]
 
     def queue(self, todo: deque, on_done) -> None:
         """Run every trial of ``todo`` (popped as they start) on the ParallelEnv's trial queue."""
         if self.env is None:
             self._build()
-        run_queue(self.env, self.policy, todo, self.queries, lambda trial, ok: on_done(trial, ok, []), self.running)
+        run_queue(self.env, self.policy, todo, self.queries, lambda trial, ok: on_done(trial, ok, Recording([], [])),
+                  self.running)
 
     def crashed(self) -> bool:
         """Whether a worker process of the current env has died."""
@@ -463,17 +476,20 @@ def evaluate_policy(
     row = {s: i for i, s in enumerate(seeds)}
     success = np.ma.masked_all((len(seeds), repeats), dtype=np.int64)
     written: list[Path] = []
+    synthesis_psnr: dict = {}
 
     bar = tqdm(total=len(trials), desc=progress, unit="trial", dynamic_ncols=True, disable=progress is None)
     tally = {"ok": 0, "done": 0, "errors": 0}
 
-    def record(trial, ok, frames):
+    def record(trial, ok, recording):
         success[row[trial[0]], trial[1]] = int(ok)
         tally["ok"], tally["done"] = tally["ok"] + int(ok), tally["done"] + 1
         show()
-        if frames:
+        if recording.frames:
             path = Path(video_dir) / f"seed{trial[0]}_repeat{trial[1]}.mp4"
-            written.append(write_mp4(path, frames, fps=config.control_freq))
+            written.append(write_mp4(path, recording.frames, fps=config.control_freq))
+        if recording.psnr:
+            synthesis_psnr[tuple(trial)] = recording.psnr
 
     def show(new_errors=()):
         tally["errors"] += len(new_errors)
@@ -499,11 +515,12 @@ def evaluate_policy(
             base_fn = functools.partial(env_fn, config)
         else:
             base_fn = functools.partial(real_in_hand_env, env_fn, config)
-        runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels)
+        score = (keys.IH_IMAGE_GT, keys.IH_IMAGE) if in_hand_transform_factory is not None and not real_rendered else None
+        runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels, score)
         errors += run(runner, recorded)
     if rest:
         runner = _Runner(policy, functools.partial(env_fn, config), in_hand_transform_factory, min(workers, len(rest)),
                          queries)
         errors += run(runner, rest)
     bar.close()
-    return Evaluation(success=success, errors=errors, videos=written)
+    return Evaluation(success=success, errors=errors, videos=written, synthesis_psnr=synthesis_psnr)

@@ -189,10 +189,13 @@ def synthesis_kwargs(sampler: dict) -> dict:
 
 class SynthesisFactory:
     """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
-    where the batched env's observations arrive); keeps the time spent per synthesized frame."""
+    where the batched env's observations arrive); keeps the time spent per synthesized frame.
+    ``out_hw``: the policy's image size (default: the agent view's). A model with
+    ``av_source_size`` reads ``keys.AV_IMAGE_NVS`` (``EnvConfig.nvs_image_size``)."""
 
-    def __init__(self, nvs_dir: str, sampler: dict, device: str):
+    def __init__(self, nvs_dir: str, sampler: dict, device: str, out_hw: tuple[int, int] | None = None):
         self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
+        self.out_hw = None if out_hw is None else tuple(int(v) for v in out_hw)
         self.transforms = []
 
     def __call__(self):
@@ -200,7 +203,10 @@ class SynthesisFactory:
         if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
             raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
                              "factory from the student's directory (python train.py stage=distill)")
-        module = NVSModule(model, **synthesis_kwargs(self.sampler))
+        # a model trained on a finer agent view reads the env's second render of it
+        av = keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
+        module = NVSModule(model, **synthesis_kwargs(self.sampler), out_hw=self.out_hw,
+                           in_keys=(av, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)))
         transform = SynthesizeInHand(module, device=self.device)
         self.transforms.append(transform)
         return transform

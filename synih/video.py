@@ -81,6 +81,27 @@ class FrameRecorder(Transform):
             out.append(frames)
         return out
 
+    def query_psnr(self, reference: NestedKey, held: NestedKey) -> list[list[float]]:
+        """Per row, per policy query: PSNR (dB) of the held panel ``held`` (e.g. the synthesized
+        in-hand view the policy read) against ``reference`` (the real one) at that query's env
+        step: how good the view was along the trial the policy actually drove."""
+        if reference not in self.in_keys or held not in self.held:
+            raise KeyError(f"FrameRecorder.query_psnr: expected a recorded panel and a held one, got {reference!r}, "
+                           f"{held!r} (panels {self.in_keys}, held {self.held})")
+        out = []
+        for steps in self._steps:
+            scores = []
+            for step in steps:
+                if held in step:
+                    a, b = step[reference].double(), step[held].double()
+                    if a.shape != b.shape:
+                        raise ValueError(f"FrameRecorder.query_psnr: {reference!r} is {tuple(a.shape)}, {held!r} is "
+                                         f"{tuple(b.shape)}; expected the same size")
+                    mse = (a - b).pow(2).mean().clamp_min(1e-10)
+                    scores.append(float(10.0 * torch.log10(255.0**2 / mse)))
+            out.append(scores)
+        return out
+
     @staticmethod
     def _rows(td: TensorDictBase) -> list[TensorDictBase]:
         if td.batch_dims > 1:

@@ -563,6 +563,37 @@ def test_multi_task_frames_pool_the_tasks_and_share_the_held_out_set(buffer):
         MultiTaskFrames({})
 
 
+def test_finer_agent_view_takes_the_agent_view_of_the_same_demonstrations_rendered_larger(demos, buffer, tmp_path):
+    """The training set of a synthesizer reading a finer agent view: AV from the re-rendered file,
+    everything else (in-hand target, poses, actions) the buffer's own; another file is refused."""
+    from synih.data.buffer import FinerAgentView
+    from synih.data.rerender import rerender
+
+    fine_path = tmp_path / "demos.64px.hdf5"
+    rerender(demos, fine_path, image_size=2 * SIZE, workers=0, progress=False)
+    view = FinerAgentView(buffer, load_buffer(fine_path))
+    assert view.splits == buffer.splits and view.path == buffer.path
+    for split in buffer.splits:
+        frames, base = view.frames(split), buffer.frames(split)
+        assert frames.get(keys.AV_IMAGE).shape[-2:] == (2 * SIZE, 2 * SIZE)
+        assert torch.equal(frames.get(keys.IH_IMAGE), base.get(keys.IH_IMAGE))
+        assert torch.equal(frames.get(keys.ACTION), base.get(keys.ACTION))
+    held = view.spaced_frames("valid", 4)
+    shrunk = torch.nn.functional.interpolate(held.get(keys.AV_IMAGE).float(), size=SIZE, mode="area")
+    assert (shrunk - buffer.spaced_frames("valid", 4).get(keys.AV_IMAGE).float()).abs().mean() < 12
+    assert view.nvs_frames("train", batch_size=2).sample().get(keys.AV_IMAGE).shape[-2:] == (2 * SIZE, 2 * SIZE)
+    two = tmp_path / "two"
+    two.mkdir()
+    with h5py.File(demos, "r") as src, h5py.File(two / "demos.hdf5", "w") as dst:  # another file: demo_1 dropped
+        src.copy(src["data"], dst, name="data")
+        del dst["data/demo_1"]
+        dst["data"].attrs["total"] = sum(dst["data"][n].attrs["num_samples"] for n in ("demo_0", "demo_2"))
+        dst["mask/train"] = np.array([b"demo_0"], dtype="S")
+        dst["mask/valid"] = np.array([b"demo_2"], dtype="S")
+    with pytest.raises(ValueError, match="split 'train' has .* frames.*not the same demonstrations re-rendered"):
+        FinerAgentView(buffer, load_buffer(two / "demos.hdf5"))
+
+
 # ------------------------------------------------------------------ parallel paths
 @pytest.mark.slow
 def test_parallel_collection_and_rerender_match_in_process(demos, tmp_path):

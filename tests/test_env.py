@@ -92,7 +92,8 @@ def test_unknown_task_fails_with_one_line_listing_valid_names():
 
 
 @pytest.mark.parametrize(
-    "kwargs", [dict(render_cameras=(IH,)), dict(render_cameras=(AV, "frontview")), dict(image_size=0)]
+    "kwargs", [dict(render_cameras=(IH,)), dict(render_cameras=(AV, "frontview")), dict(image_size=0),
+               dict(nvs_image_size=0), dict(nvs_image_size=64.0)]
 )
 def test_bad_config_is_rejected(kwargs):
     with pytest.raises(ValueError, match="EnvConfig"):
@@ -238,6 +239,29 @@ def test_agentview_only_never_renders_in_hand_camera(lift_av):
     # ... while the in-hand pose is still there, every step (what av_synih needs)
     assert r["next", keys.extrinsic_key(IH)].shape == (4, 4, 4)
     assert r["next", keys.T_AV_IH].shape == (4, 4, 4)
+
+
+def test_the_agent_view_is_rendered_again_at_the_synthesizers_size_where_asked(lift_av):
+    """nvs_image_size: a second, finer agent view of the same scene under AV_IMAGE_NVS (declared in
+    the spec), the policy's image unchanged; unset, neither the key nor the config record has it."""
+    fine = make_env(EnvConfig("Lift", render_cameras=(AV,), image_size=64, horizon=5, seed=0, nvs_image_size=128))
+    try:
+        lift_av.set_seed(3)
+        fine.set_seed(3)
+        a, b = lift_av.reset(), fine.reset()
+        assert fine.observation_spec[keys.AV_IMAGE_NVS].shape == (3, 128, 128)
+        check_env_specs(fine)
+    finally:
+        fine.close()
+    assert b[keys.AV_IMAGE_NVS].shape == (3, 128, 128) and b[keys.AV_IMAGE_NVS].dtype == torch.uint8
+    assert torch.equal(a[keys.AV_IMAGE], b[keys.AV_IMAGE])
+    _assert_scene_image(b[keys.AV_IMAGE_NVS], "finer agent view")
+    shrunk = torch.nn.functional.interpolate(b[keys.AV_IMAGE_NVS][None].float(), size=64, mode="area")[0]
+    other = torch.nn.functional.interpolate(b[keys.AV_IMAGE_NVS][None].float().flip(-1), size=64, mode="area")[0]
+    same, mirrored = (shrunk - a[keys.AV_IMAGE].float()).abs().mean(), (other - a[keys.AV_IMAGE].float()).abs().mean()
+    assert same < 0.5 * mirrored, (same, mirrored)  # the same view, only finer
+    assert keys.AV_IMAGE_NVS not in a.keys(True) and "nvs_image_size" not in lift_av.config.record()
+    assert fine.config.record()["nvs_image_size"] == 128
 
 
 def test_truncated_at_horizon(lift_av):

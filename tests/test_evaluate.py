@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synih.evaluate import build_results, eval_seeds, success_summary, two_stage, write_results
+from synih.evaluate import build_results, closed_loop_synthesis, eval_seeds, success_summary, two_stage, write_results
 
 
 def test_eval_seeds_are_small_and_shared():
@@ -55,6 +55,15 @@ def test_results_schema_for_av_synih(tmp_path):
         build_results("lift", "av_synih", "fmp", [0, 1], direct, in_hand_source="nvs")
     with pytest.raises(ValueError, match="nvs metrics"):
         build_results("lift", "av_synih", "fmp", [0, 1], direct, av_only=av, in_hand_source="nvs")
+
+
+def test_closed_loop_synthesis_scores_each_recorded_trial_and_all_their_queries():
+    success = np.array([[1, 0], [0, 0]])
+    out = closed_loop_synthesis([5, 6], success, {(6, 0): [10.0], (5, 1): [14.0, 18.0, 16.0]})
+    assert out["psnr"] == 14.5  # every query counts once
+    assert out["trials"] == [{"seed": 5, "repeat": 1, "success": 0, "queries": 3, "psnr": 16.0},
+                             {"seed": 6, "repeat": 0, "success": 0, "queries": 1, "psnr": 10.0}]
+    assert closed_loop_synthesis([5, 6], success, {}) is None
 
 
 def test_errored_trials_are_left_out_of_every_rate_and_listed():

@@ -472,6 +472,23 @@ def test_av_crop_is_more_learned_input_channels_dropped_with_c_concat():
         NVSConfig(av_crop=-0.1)
 
 
+def test_a_model_of_a_finer_agent_view_reads_only_that_size():
+    """av_source_size: the model reads (and trains on) agent views of that size and is refused one
+    of another size (the policy's, by mistake) with a one-line error; bad sizes are refused."""
+    av, ih, T, fovy = _facing_batch(2)
+    fine = torch.nn.functional.interpolate(av.float(), size=(96, 96), mode="bicubic").clamp(0, 255).to(torch.uint8)
+    model = _tiny(av_crop=0.3, av_source_size=fine.shape[-1]).eval()
+    with torch.no_grad():
+        cond = model.encode_condition(fine, T, fovy)
+        assert cond.crop.abs().sum() > 0
+        with pytest.raises(ValueError, match=rf"av_image is \({av.shape[-2]}, {av.shape[-1]}\).*{fine.shape[-1]}x{fine.shape[-1]}"):
+            model.encode_condition(av, T, fovy)
+    model.training_loss(fine, ih, T, fovy, generator=torch.Generator().manual_seed(0)).backward()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="av_source_size"):
+            NVSConfig(av_source_size=bad)
+
+
 def _shift(dx: float) -> torch.Tensor:
     T = torch.eye(4)
     T[0, 3] = dx

@@ -60,6 +60,8 @@ def test_the_full_agent_view_synthesizer_keeps_the_artifact_key_it_had_before_th
 
     default, full_frame, absent = spec(), spec("nvs.model.av_crop=0"), spec("~nvs.model.av_crop")
     assert full_frame == absent and default != full_frame
+    assert spec("nvs.model.av_source_size=0") == spec("~nvs.model.av_source_size") == default  # the policy's view
+    assert spec("nvs.model.av_source_size=128") != default
     assert spec("nvs.model.av_crop=0.36") == default and spec("nvs.model.av_crop=0.3") != default
 
 
@@ -263,3 +265,29 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
                              cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert missing.returncode != 0 and "Traceback" not in missing.stdout + missing.stderr
     assert "no demonstrations of stack at" in missing.stderr and "stage=collect task=stack" in missing.stderr
+
+
+@pytest.mark.slow
+def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and_acts_through_the_env(tmp_path):
+    """nvs.model.av_source_size: the demonstrations are re-rendered once at that size for the
+    synthesizer's training; at evaluation the env renders the agent view a second time at it; the
+    policies are the paper's own (shared, not retrained) and the synthesized image the policy's
+    size; 0 keeps the default synthesizer's key."""
+    data = f"data.root={tmp_path / 'data'}"
+    base = _train(data, f"hydra.run.dir={tmp_path / 'base'}")
+    out = _train(data, "nvs.model.av_source_size=64", f"hydra.run.dir={tmp_path / 'fine'}")
+    assert "[nvs] rendered 3 demonstrations at 64 px" in out and "[nvs] trained small on lift" in out
+    assert "[policy] trained" not in out and out.count("[policy] reusing") == 2
+    res = json.loads((tmp_path / "fine" / "results.json").read_text())
+    assert res["nvs"]["model"]["av_source_size"] == 64 and res["errors"] == []
+    assert res["nvs"]["artifact"] != json.loads((tmp_path / "base" / "results.json").read_text())["nvs"]["artifact"]
+    assert res["nvs"]["psnr"] > 0 and res["nvs"]["ms_per_frame"] > 0
+    rendered = tmp_path / "data" / "lift" / "demos.64px.hdf5"
+    from synih.data.hdf5 import open_dataset
+
+    with open_dataset(rendered) as r:
+        assert r.episode(r.demos[0]).obs["obs/agentview_image"].shape[1:] == (64, 64, 3)
+    again = _train(data, "nvs.model.av_source_size=64", "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
+    assert "[nvs] reusing" in again and "rendered" not in again
+    assert "trained" not in _train(data, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
+    assert "[nvs] trained" in base

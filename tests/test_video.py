@@ -87,6 +87,13 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
     assert not np.array_equal(real, synthesized)
     # between queries the synthesized panel is the view the policy last read (synthesis runs per query)
     assert np.array_equal(frames[3][:, 64:], synthesized) and not np.array_equal(frames[3][:, :32], frames[0][:, :32])
+    # closed-loop synthesis quality: at each of the 2 queries (reset, after the first chunk) the view read vs the real one
+    (scores,) = rec.query_psnr(keys.IH_IMAGE_GT, keys.IH_IMAGE)
+    by_hand = [10 * np.log10(255.0**2 / ((frames[t][:, 32:64].astype(float) - frames[t][:, 64:]) ** 2).mean())
+               for t in (0, 4)]
+    np.testing.assert_allclose(scores, by_hand, rtol=1e-9)
+    with pytest.raises(KeyError, match="query_psnr"):
+        rec.query_psnr(keys.IH_IMAGE, keys.IH_IMAGE_GT)  # the real view is not held
 
 
 def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only(tmp_path, monkeypatch):
@@ -104,6 +111,8 @@ def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only
     assert video.shape == (8 + 1, 32, 96, 3)  # agent view | real in-hand | synthesized, every env step
     assert renders.count(keys.EYE_IN_HAND) == len(video)  # the 3 other trials never render it
     assert renders.count(keys.AGENTVIEW) == 4 * len(video)
+    assert list(out.synthesis_psnr) == [(0, 0)] and len(out.synthesis_psnr[(0, 0)]) == 2  # one per query
+    assert all(np.isfinite(v) and v > 0 for v in out.synthesis_psnr[(0, 0)])
 
 
 def test_every_recorded_trial_on_one_worker_has_a_frame_per_env_step(tmp_path):
@@ -115,3 +124,4 @@ def test_every_recorded_trial_on_one_worker_has_a_frame_per_env_step(tmp_path):
                           video_dir=tmp_path, progress=None)
     assert out.success.sum() == 0  # every trial runs to the step limit
     assert [len(read_mp4(p)) for p in out.videos] == [16 + 1] * 3  # not one frame per query after the first trial
+    assert out.synthesis_psnr == {}  # the real in-hand view: nothing synthesized to score

@@ -232,6 +232,33 @@ class DemoBuffer:
         return PolicyWindows(self.frames(split), sampler, batch_size, obs_keys, generator, swap)
 
 
+class FinerAgentView(DemoBuffer):
+    """``buffer`` with its agent-view images taken from ``finer``: the same demonstrations
+    rendered at a larger size (:func:`synih.data.rerender.rerender`). The training set of a
+    synthesizer that reads a finer agent view than the policy (``NVSConfig.av_source_size``)
+    while its target stays the policy's in-hand image. Checked on construction: both hold the
+    same frames per split with the same T_AV->IH."""
+
+    def __init__(self, buffer: DemoBuffer, finer: DemoBuffer):
+        self.path, self.splits, self.stats_dict = buffer.path, buffer.splits, buffer.stats_dict
+        self.finer_path = finer.path
+        self._frames = {}
+        for split in self.splits:
+            base, fine = buffer.frames(split), finer.frames(split) if split in finer.splits else None
+            if fine is None or fine.batch_size != base.batch_size:
+                got = "none" if fine is None else fine.batch_size[0]
+                raise ValueError(f"{finer.path}: split {split!r} has {got} frames, {buffer.path} has "
+                                 f"{base.batch_size[0]}: not the same demonstrations re-rendered")
+            ends = torch.tensor([0, base.batch_size[0] - 1])
+            a, b = (t.get(keys.T_AV_IH)[ends].as_subclass(torch.Tensor) for t in (base, fine))
+            if not torch.allclose(a, b, atol=1e-4):
+                raise ValueError(f"{finer.path}: split {split!r}'s camera poses differ from {buffer.path}'s: not the "
+                                 "same demonstrations re-rendered")
+            frames = base.select(*base.keys(True, True)).unlock_()
+            frames.set(keys.AV_IMAGE, fine.get(keys.AV_IMAGE))
+            self._frames[split] = frames
+
+
 def frame_replay(frames: TensorDict, batch_size: int, generator=None) -> TensorDictReplayBuffer:
     """Uniform random single-frame batches [B] of ``frames`` [N] (TorchRL storage and sampler)."""
     return TensorDictReplayBuffer(storage=TensorStorage(frames), sampler=RandomSampler(), batch_size=batch_size,

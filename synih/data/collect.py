@@ -79,7 +79,7 @@ def make_env_args(config) -> dict:
     EnvConfig under ``synih_env_config`` (robomimic ignores extra keys)."""
     kwargs = config.robosuite_kwargs()
     args = schema.env_args(config.env_name, kwargs)
-    args["synih_env_config"] = dataclasses.asdict(config)
+    args["synih_env_config"] = config.record()
     return args
 
 

@@ -16,6 +16,7 @@ ourselves (robosuite's camera observables are off: no render is wasted on a subs
 Output keys (synih.keys), all batch-less:
     AV_IMAGE                       uint8 [3, H, W], upright (always)
     IH_IMAGE                       uint8 [3, H, W], upright (only if EYE_IN_HAND is rendered)
+    AV_IMAGE_NVS                   uint8 [3, S, S], the agent view at S = nvs_image_size (only if set)
     EEF_POS, EEF_QUAT (xyzw), GRIPPER_QPOS   float32 [3], [4], [2]
     extrinsic_key(cam)             float32 [4, 4] camera-to-world, OpenCV axes, cam in CAMERAS
     intrinsic_key(cam)             float32 [3, 3] at image_size
@@ -62,6 +63,9 @@ class EnvConfig:
     ``render_cameras`` names the cameras whose images are rendered (must include the agent view;
     add ``keys.EYE_IN_HAND`` for the real in-hand image). Poses of both cameras are always given.
     ``seed`` fixes object placement, robot initial noise and object sizes (None: unseeded).
+    ``nvs_image_size``: also render the agent view at this size under ``keys.AV_IMAGE_NVS``, for a
+    synthesizer that reads a finer agent view than the policy (``NVSConfig.av_source_size``); a
+    real camera's frame is far larger than the policy's input, so this costs no extra sensor.
     """
 
     env_name: str = "Lift"
@@ -73,6 +77,7 @@ class EnvConfig:
     cheap_render: bool = True
     hard_reset: bool = False
     seed: int | None = 0
+    nvs_image_size: int | None = None
 
     def __post_init__(self):
         if self.env_name not in TASKS:
@@ -91,6 +96,17 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name}: expected a positive int, got {value!r}")
         if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
             raise ValueError(f"EnvConfig.seed: expected a non-negative int or None, got {self.seed!r}")
+        size = self.nvs_image_size
+        if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size <= 0):
+            raise ValueError(f"EnvConfig.nvs_image_size: expected a positive int or None, got {size!r}")
+
+    def record(self) -> dict:
+        """The config as a plain dict, without ``nvs_image_size`` where unset (records written
+        before it existed, e.g. cached evaluations and demonstration files, stay as they were)."""
+        out = dataclasses.asdict(self)
+        if out["nvs_image_size"] is None:
+            del out["nvs_image_size"]
+        return out
 
     def robosuite_kwargs(self) -> dict:
         """Keyword arguments of ``robosuite.make(env_name, **kwargs)`` (also robomimic's env_kwargs)."""
@@ -168,6 +184,9 @@ class RobosuiteEnv(EnvBase):
         obs[keys.AV_IMAGE] = Unbounded(**image)
         if self.render_ih:
             obs[keys.IH_IMAGE] = Unbounded(**image)
+        if self.config.nvs_image_size:
+            s = self.config.nvs_image_size
+            obs[keys.AV_IMAGE_NVS] = Unbounded(**{**image, "shape": (3, s, s)})
         obs[keys.EEF_POS] = Unbounded(shape=(3,), dtype=torch.float32, device=self.device)
         obs[keys.EEF_QUAT] = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
         gripper_dim = np.asarray(rs_obs["robot0_gripper_qpos"]).shape
@@ -189,9 +208,10 @@ class RobosuiteEnv(EnvBase):
         )
 
     # ---------------------------------------------------------------- observations
-    def _render(self, camera: str) -> torch.Tensor:
-        """uint8 [3, H, W], upright: MuJoCo reads pixels bottom row first, so flip rows once."""
-        size = self.config.image_size
+    def _render(self, camera: str, size: int | None = None) -> torch.Tensor:
+        """uint8 [3, S, S] at ``size`` (default image_size), upright: MuJoCo reads pixels bottom
+        row first, so flip rows once."""
+        size = size or self.config.image_size
         img = self.robosuite_env.sim.render(camera_name=camera, width=size, height=size)
         return torch.from_numpy(np.ascontiguousarray(img[::-1])).permute(2, 0, 1).contiguous()
 
@@ -210,6 +230,8 @@ class RobosuiteEnv(EnvBase):
         out[keys.AV_IMAGE] = self._render(keys.AGENTVIEW)
         if self.render_ih:
             out[keys.IH_IMAGE] = self._render(keys.EYE_IN_HAND)
+        if self.config.nvs_image_size:
+            out[keys.AV_IMAGE_NVS] = self._render(keys.AGENTVIEW, self.config.nvs_image_size)
         out[keys.EEF_POS] = _float32(rs_obs["robot0_eef_pos"])
         out[keys.EEF_QUAT] = _float32(rs_obs["robot0_eef_quat"])
         out[keys.GRIPPER_QPOS] = _float32(rs_obs["robot0_gripper_qpos"])

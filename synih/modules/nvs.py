@@ -18,6 +18,8 @@ the gripper (a square of ``av_crop`` metres where the in-hand camera's working p
 :func:`synih.images.crop_around_point`), taken from the camera-resolution image and resized to
 the model's. The full frame at the model's resolution shows a small object as a few pixels; the
 crop shows whether it is on the table, under the fingers or held, wherever the arm is.
+``av_source_size`` > 0: the model reads the agent view rendered at that size, finer than the
+policy's input (a real camera's frame is far larger than 64 px), so the crop has more pixels.
 
 Tensor conventions at the boundary (``NVSModel.training_loss`` / ``sample`` / ``NVSModule``):
 images uint8 [B, 3, H, W] at camera resolution (resized to the model's resolution inside),
@@ -96,6 +98,7 @@ class NVSConfig:
     pose_embedding: bool = False  # also add a projection of the pose to the UNet's time embedding (every block)
     pose_map: Literal["none", "plucker"] = "none"  # "plucker": the target camera's per-pixel rays as 6 input channels
     av_crop: float = 0.0  # > 0: the agent view cropped around the gripper (this side, metres) as more input channels
+    av_source_size: int = 0  # > 0: reads the agent view rendered at this size (keys.AV_IMAGE_NVS), not the policy's
     # what the model learns and from which inputs
     objective: Literal["diffusion", "regression"] = "diffusion"
     regression_loss: Literal["l1", "mse"] = "l1"
@@ -144,6 +147,8 @@ class NVSConfig:
             bad(f"pose_map={self.pose_map!r}, expected one of {POSE_MAPS}")
         if not (isinstance(self.av_crop, (int, float)) and 0.0 <= self.av_crop <= 2.0):
             bad(f"av_crop={self.av_crop!r}, expected the crop's side in metres in [0, 2] (0: no crop)")
+        if not isinstance(self.av_source_size, int) or isinstance(self.av_source_size, bool) or self.av_source_size < 0:
+            bad(f"av_source_size={self.av_source_size!r}, expected the agent view's size in pixels (0: the policy's)")
         if self.prediction_type not in PREDICTION_TYPES:
             bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
@@ -389,6 +394,10 @@ class NVSModel(nn.Module):
         drop_concat: torch.Tensor | None = None,
     ) -> Condition:
         """Token [B, 1, D] and c_concat [B, C, h, w]; ``drop_*`` [B] bool zero them per sample."""
+        want = self.config.av_source_size
+        if want and tuple(av_image.shape[-2:]) != (want, want):
+            raise ValueError(f"NVSModel {self.config.name!r}: av_image is {tuple(av_image.shape[-2:])}, but the model reads "
+                             f"agent views rendered at {want}x{want} (av_source_size; keys.AV_IMAGE_NVS at evaluation)")
         x = self._to_model_images(av_image, "av_image")
         fovy = _check_pose(T_av_ih, fovy, x.shape[0])
         if self.config.condition == "pose_only":

@@ -227,8 +227,9 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
     """One row per (task, arm) with a synthesized-view result: the AV-only success (the arm's
     two-stage AV-only trials), AV+GT-IH of the default arm (the gap every arm is measured
     against) and of the arm's own policy where it has one, direct and two-stage success, the
-    direct recovery ``(direct - AV) / (AV+GT-IH - AV)`` (None under ``GAIN_MIN``), and the
-    synthesizer's held-out PSNR (whole frame, varying pixels)."""
+    direct recovery ``(direct - AV) / (AV+GT-IH - AV)`` (None under ``GAIN_MIN``), the
+    synthesizer's held-out PSNR (whole frame, varying pixels) and, where recorded, its PSNR along
+    the policy's own trials (``nvs.closed_loop``)."""
     def by_source(results):
         return {(r["task"], r.get("in_hand_source")): r for r in results}
 
@@ -252,6 +253,7 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
                          "two_stage": r["protocols"]["two_stage"]["success_rate_mean"],
                          "recovery": None if gt is None else recovery_share(r["success_rate_mean"], av, gt_mean),
                          "psnr": nvs.get("psnr"), "psnr_mask": nvs.get("psnr_mask"),
+                         "closed_loop": (nvs.get("closed_loop") or {}).get("psnr"),
                          "trials": (len(r["seeds"]), r.get("repeats") or len(r["success"][0]))})
     return sorted(rows, key=lambda row: (row["task"], row["arm"] != "default", row["arm"]))
 
@@ -262,16 +264,18 @@ def arms_table(rows: list[dict]) -> str:
         return "–" if x is None else fmt.format(x)
 
     lines = ["| task | arm | AV | AV+GT-IH | own policy, real IH | direct | two-stage | direct recovery "
-             "| NVS PSNR dB | varying pixels dB |", "|" + "---|" * 10]
+             "| NVS PSNR dB | varying pixels dB | closed-loop dB |", "|" + "---|" * 11]
     for r in rows:
         lines.append(f"| {r['task']} | {r['arm']} | {f(r['av'])} | {f(r['gtih'])} | {f(r['own_gtih'])} | "
                      f"{_pm(*r['direct'])} | {f(r['two_stage'])} | {f(r['recovery'], '{:.0%}')} | "
-                     f"{f(r['psnr'])} | {f(r['psnr_mask'])} |")
+                     f"{f(r['psnr'])} | {f(r['psnr_mask'])} | {f(r['closed_loop'])} |")
     trials = sorted({r["trials"] for r in rows})
     lines += ["", "success rate over " + ", ".join(f"{a} seeds x {b} repeats" for a, b in trials)
               + "; AV: the arm's two-stage AV-only trials; AV+GT-IH: the default arm's dual-view policy on the real "
               "in-hand view; own policy, real IH: the arm's own dual-view policy where it trained one",
-              f"direct recovery: (direct - AV) / (AV+GT-IH - AV); – where that gain is under {GAIN_MIN:.2f}"]
+              f"direct recovery: (direct - AV) / (AV+GT-IH - AV); – where that gain is under {GAIN_MIN:.2f}",
+              "NVS PSNR: held-out demonstration frames; closed-loop: the synthesized view against the real one at "
+              "each query of the recorded trials (nvs.closed_loop; – where none was recorded)"]
     return "\n".join(lines)
 
 

@@ -183,14 +183,15 @@ def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
         publish(r, tmp_path, "cpu")
     cotrain = [build_results("can", "av_gtih", "fmp", seeds, np.array([[1, 1], [1, 1]]), in_hand_source="render"),
                build_results("can", "av_synih", "fmp", seeds, np.array([[1, 1], [1, 0]]), av_only=av,
-                             in_hand_source="nvs", nvs={"psnr": 22.0, "psnr_mask": 19.5, "ssim": 0.8, "ms_per_frame": 5.0})]
+                             in_hand_source="nvs", nvs={"psnr": 22.0, "psnr_mask": 19.5, "ssim": 0.8, "ms_per_frame": 5.0,
+                                                        "closed_loop": {"psnr": 15.25, "trials": []}})]
     for r in cotrain:
         publish(r, tmp_path, "cpu", arm="cotrain")
     publish(build_results("can", "av_gtih", "fmp", seeds, av, in_hand_source="render"), tmp_path, "cpu", arm="long")
     main([str(tmp_path), "--arms", "cpu"])
     table = (tmp_path / "arms_cpu.md").read_text()
-    assert "| can | default | 0.25 | 0.75 | – | 0.75 ± 0.25 | 0.75 | 100% | 21.00 | – |" in table
-    assert "| can | cotrain | 0.25 | 0.75 | 1.00 | 0.75 ± 0.25 | 0.75 | 100% | 22.00 | 19.50 |" in table
+    assert "| can | default | 0.25 | 0.75 | – | 0.75 ± 0.25 | 0.75 | 100% | 21.00 | – | – |" in table
+    assert "| can | cotrain | 0.25 | 0.75 | 1.00 | 0.75 ± 0.25 | 0.75 | 100% | 22.00 | 19.50 | 15.25 |" in table
     assert "long" not in table  # no synthesized-view result: not an arm of this comparison
     retrained = build_results("can", "av_synih", "fmp", seeds, np.array([[1, 1], [1, 0]]), av_only=np.ones((2, 2), int),
                               in_hand_source="nvs", nvs={"psnr": 22.0, "ssim": 0.8, "ms_per_frame": 5.0})

@@ -18,7 +18,7 @@ model:                   # NVSConfig overrides
                          # steps: 17.14 / 17.21 dB held out against 16.34 / 15.62, direct success 0.15 / 0.17 vs 0.00
   av_source_size: 0      # > 0: read the agent view rendered at this size (the env renders it twice; training
                          # re-renders the demonstrations from their states once), so the crop gets more pixels.
-                         # Can, 128, 2000 steps: 17.01 dB held out against 17.17, direct success 0.03 vs 0.18
+                         # Can, 128, 2000 steps: 17.01 dB held out against 17.17, direct success 0.12 vs 0.18
   pose_embedding: false  # true: the pose also enters every UNet block via the time embedding (+0.16 dB at 400 steps)
 train:                   # NVSTrainerConfig
   num_steps: 3000         # the time budget (profile) ends training first on a CPU

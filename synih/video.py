@@ -88,18 +88,20 @@ class FrameRecorder(Transform):
         if reference not in self.in_keys or held not in self.held:
             raise KeyError(f"FrameRecorder.query_psnr: expected a recorded panel and a held one, got {reference!r}, "
                            f"{held!r} (panels {self.in_keys}, held {self.held})")
+        from torchmetrics.functional.image import peak_signal_noise_ratio
+
         out = []
         for steps in self._steps:
-            scores = []
-            for step in steps:
-                if held in step:
-                    a, b = step[reference].double(), step[held].double()
-                    if a.shape != b.shape:
-                        raise ValueError(f"FrameRecorder.query_psnr: {reference!r} is {tuple(a.shape)}, {held!r} is "
-                                         f"{tuple(b.shape)}; expected the same size")
-                    mse = (a - b).pow(2).mean().clamp_min(1e-10)
-                    scores.append(float(10.0 * torch.log10(255.0**2 / mse)))
-            out.append(scores)
+            pairs = [(step[reference], step[held]) for step in steps if held in step]
+            if pairs and pairs[0][0].shape != pairs[0][1].shape:
+                raise ValueError(f"FrameRecorder.query_psnr: {reference!r} is {tuple(pairs[0][0].shape)}, {held!r} is "
+                                 f"{tuple(pairs[0][1].shape)}; expected the same size")
+            if not pairs:
+                out.append([])
+                continue
+            real, shown = (torch.stack(x).double() / 255.0 for x in zip(*pairs))
+            psnr = peak_signal_noise_ratio(shown, real, data_range=1.0, reduction="none", dim=(1, 2, 3))
+            out.append(psnr.tolist())
         return out
 
     @staticmethod

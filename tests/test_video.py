@@ -91,7 +91,7 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
     (scores,) = rec.query_psnr(keys.IH_IMAGE_GT, keys.IH_IMAGE)
     by_hand = [10 * np.log10(255.0**2 / ((frames[t][:, 32:64].astype(float) - frames[t][:, 64:]) ** 2).mean())
                for t in (0, 4)]
-    np.testing.assert_allclose(scores, by_hand, rtol=1e-9)
+    np.testing.assert_allclose(scores, by_hand, rtol=1e-6)  # torchmetrics rounds its log differently
     with pytest.raises(KeyError, match="query_psnr"):
         rec.query_psnr(keys.IH_IMAGE, keys.IH_IMAGE_GT)  # the real view is not held
 

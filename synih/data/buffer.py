@@ -241,7 +241,6 @@ class FinerAgentView(DemoBuffer):
 
     def __init__(self, buffer: DemoBuffer, finer: DemoBuffer):
         self.path, self.splits, self.stats_dict = buffer.path, buffer.splits, buffer.stats_dict
-        self.finer_path = finer.path
         self._frames = {}
         for split in self.splits:
             base, fine = buffer.frames(split), finer.frames(split) if split in finer.splits else None

@@ -63,6 +63,11 @@ nvs:                 # shared by every nvs= (the group file holds the model, tra
   pretrain:           # a multi-task prior, adapted to this task by nvs.train (finetune: full | lora)
     tasks: null       # e.g. [can,square,stack,coffee,mug_cleanup]: trained from scratch on their data.root demos
     num_steps: null   # the prior's training steps (null: nvs.train.num_steps)
+  onpolicy:           # DAgger for the synthesizer (views=av_synih): train it further on the states the policy drives to
+    rounds: 0         # each round: the policy acts on the last round's views on `trials` fresh seeds, the simulator
+    trials: 40        #   renders the real in-hand camera along the way, and the synthesizer trains num_steps more
+    seed_start: 1000000  #   steps on the demonstrations plus every round's frames (0 rounds: demonstrations alone)
+    num_steps: 2000
   train:
     num_demos: null   # train on the first N training demonstrations only (null: all)
     hide_gripper_prob: 0.0  # cover the gripper in this fraction of the training agent views (the pose must place it)

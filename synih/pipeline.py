@@ -253,6 +253,8 @@ def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
     nvs.pop("distill", None)
     if not pretrain_tasks(cfg):  # the settings at their defaults leave the hash as it was
         nvs.pop("pretrain", None)
+    if not onpolicy_rounds(cfg):
+        nvs.pop("onpolicy", None)
     train = nvs.get("train") if isinstance(nvs.get("train"), dict) else {}
     if train.get("num_demos") is None:
         train.pop("num_demos", None)
@@ -318,6 +320,8 @@ def stage_nvs(cfg: DictConfig) -> Path:
 
     if cfg.nvs.get("frozen"):  # the base synthesizer as it is (pretrained vs fine-tuned)
         return frozen_nvs(cfg)
+    if onpolicy_rounds(cfg):
+        return stage_nvs_onpolicy(cfg)
     buffer, fp = nvs_buffer(cfg)
     base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
     spec = nvs_spec(cfg, fp)
@@ -415,9 +419,109 @@ def frozen_nvs(cfg: DictConfig) -> Path:
         return path
     if not path.is_file():
         raise FileNotFoundError(f"nvs.base={path}: no such NVS directory or ZeroNVS .ckpt file")
-    art = Artifact(cfg.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": _plain(cfg.nvs)})
+    nvs = {k: v for k, v in _plain(cfg.nvs).items() if k != "onpolicy"}  # a frozen base is never trained further
+    art = Artifact(cfg.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": nvs})
     nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **dict(_plain(cfg.nvs.model) or {}))
     art.build(lambda d: save_nvs(d / "nvs", load_base_model(path, nvs_cfg)))
+    return art.dir / "nvs"
+
+
+# ------------------------------------------------------------------------ on-policy rounds
+def onpolicy_settings(cfg: DictConfig) -> dict:
+    """``nvs.onpolicy`` as plain values: rounds, trials (per round), seed_start, num_steps."""
+    node = _plain(cfg.nvs.get("onpolicy")) or {}
+    return {"rounds": int(node.get("rounds") or 0), "trials": int(node.get("trials") or 0),
+            "seed_start": int(node.get("seed_start") or 0), "num_steps": int(node.get("num_steps") or 0)}
+
+
+def onpolicy_rounds(cfg: DictConfig) -> int:
+    """``nvs.onpolicy.rounds``: how many times the synthesizer was trained further on the frames
+    of the policy's own trials (0: on the demonstrations alone)."""
+    return onpolicy_settings(cfg)["rounds"]
+
+
+def at_round(cfg: DictConfig, rounds: int) -> DictConfig:
+    """``cfg`` with ``nvs.onpolicy.rounds=rounds`` (the synthesizer of an earlier round)."""
+    out = cfg.copy()
+    OmegaConf.update(out, "nvs.onpolicy.rounds", int(rounds), force_add=True)
+    return out
+
+
+def onpolicy_seeds(cfg: DictConfig) -> list[int]:
+    """The trial seeds of round ``nvs.onpolicy.rounds``: ``trials`` fresh seeds per round from
+    ``seed_start`` (far from the evaluation's small seeds, below the demonstrations' 10_000_000)."""
+    o = onpolicy_settings(cfg)
+    start = o["seed_start"] + (o["rounds"] - 1) * o["trials"]
+    return list(range(start, start + o["trials"]))
+
+
+def stage_onpolicy(cfg: DictConfig) -> Path:
+    """Collect (or reuse) the frames of round ``nvs.onpolicy.rounds``: the view config's policy
+    acting on the in-hand view synthesized by the previous round's synthesizer, on
+    :func:`onpolicy_seeds`, with the real in-hand camera rendered along the way
+    (:func:`synih.onpolicy.collect_onpolicy_frames`). The env's model seed is the first trial
+    seed, not the evaluation's, so no evaluation scene is trained on. Returns the entry's directory."""
+    from synih.artifacts import Artifact
+    from synih.onpolicy import collect_onpolicy_frames
+    from synih.rollout import TRIAL_VERSION
+    from synih.transforms import SynthesisFactory
+
+    previous = at_round(cfg, onpolicy_rounds(cfg) - 1)
+    nvs_dir = synthesizer_dir(previous)
+    policy_dir = stage_policy(cfg)
+    seeds = onpolicy_seeds(cfg)
+    env_config = dataclasses.replace(eval_env_config(cfg), seed=seeds[0])
+    sampler = {k: v for k, v in (_plain(cfg.nvs.sampler) or {}).items() if k not in _SAMPLER_SPEED_KEYS}
+    spec = {"task": cfg.task.name, "synthesizer": nvs_dir.parent.name, "policy": policy_dir.parent.name,
+            "seeds": seeds, "max_steps": int(cfg.eval.max_steps), "sampler": sampler, "env": env_config.record(),
+            "trial_version": TRIAL_VERSION}
+    art = Artifact(cfg.artifacts.root, "nvs_onpolicy", spec)
+    if art.done:
+        print(f"[nvs] reusing the on-policy frames {art.dir}")
+        return art.dir
+    factory = SynthesisFactory(str(nvs_dir), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device),
+                               out_hw=image_hw(cfg))
+
+    def build(d: Path):
+        t0 = time.time()
+        record = collect_onpolicy_frames(policy_dir, env_config, seeds, d, max_steps=int(cfg.eval.max_steps),
+                                         in_hand_transform_factory=factory, workers=int(cfg.eval.workers),
+                                         progress=f"{sweep_position()}on-policy {cfg.task.name} round {onpolicy_rounds(cfg)}")
+        psnr = [t["psnr"] for t in record["trials"] if t["psnr"] is not None]
+        print(f"[nvs] on-policy round {onpolicy_rounds(cfg)}: {len(record['trials'])} trials "
+              f"(success {record['success_rate']:.2f}), {record['frames']} frames, synthesized view "
+              f"{sum(psnr) / max(len(psnr), 1):.2f} dB along them, in {time.time() - t0:.0f} s -> {d}")
+
+    art.build(build)
+    return art.dir
+
+
+def stage_nvs_onpolicy(cfg: DictConfig) -> Path:
+    """Train (or reuse) the synthesizer of round ``nvs.onpolicy.rounds`` (DAgger on the
+    synthesizer): the previous round's synthesizer trained ``nvs.onpolicy.num_steps`` more steps
+    on the demonstrations pooled with the frames of every round so far (:func:`stage_onpolicy`).
+    Validation stays on the held-out demonstrations. Returns its model directory."""
+    from synih.artifacts import Artifact
+    from synih.data.buffer import WithExtraFrames
+    from synih.onpolicy import load_onpolicy_frames
+    from synih.training.nvs_trainer import train_nvs
+
+    rounds = onpolicy_rounds(cfg)
+    base = stage_nvs(at_round(cfg, rounds - 1))
+    collected = [stage_onpolicy(at_round(cfg, r)) for r in range(1, rounds + 1)]
+    buffer, fp = nvs_buffer(cfg)
+    spec = {**nvs_spec(cfg, fp), "base": base.parent.name, "onpolicy_frames": [d.name for d in collected]}
+    art = Artifact(cfg.artifacts.root, "nvs", spec)
+    if art.done:
+        print(f"[nvs] reusing {art.dir}")
+        return art.dir / "nvs"
+    _, trainer_cfg = nvs_configs(cfg)
+    trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=onpolicy_settings(cfg)["num_steps"])
+    frames = WithExtraFrames(buffer, [load_onpolicy_frames(d) for d in collected])
+    train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}-onpolicy{rounds}", trainer_cfg.num_steps, "nvs",
+                 lambda d, logger: train_nvs(frames, None, trainer_cfg, d, logger=logger, base_dir=base),
+                 f"[nvs] round {rounds}: trained {base} further on {sum(f.batch_size[0] for f in frames.extra)} "
+                 f"on-policy frames and the demonstrations")
     return art.dir / "nvs"
 
 
@@ -923,11 +1027,35 @@ def check_config(cfg: DictConfig) -> None:
                                  "give one")
             for task in pretrain_tasks(cfg):
                 prior_demos(cfg, task)
+        check_onpolicy(cfg)
         sampler = cfg.nvs.get("sampler") or {}
         if sampler.get("name", "ddim") not in SAMPLER_NAMES:
             raise ValueError(f"config nvs.sampler.name={sampler.get('name')!r}: expected one of {SAMPLER_NAMES}")
         _setting(cfg, "nvs.sampler.num_steps", int, 1, none_ok=True)
         _setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
+
+
+def check_onpolicy(cfg: DictConfig) -> None:
+    """``nvs.onpolicy``: numbers in range, and rounds only where the policy acts on a synthesized
+    view of a simulated task whose synthesizer is trained on the policy's own image size."""
+    if not _setting(cfg, "nvs.onpolicy.rounds", int, 0, none_ok=True):
+        return
+    _setting(cfg, "nvs.onpolicy.trials", int, 1)
+    _setting(cfg, "nvs.onpolicy.num_steps", int, 1)
+    _setting(cfg, "nvs.onpolicy.seed_start", int, 0, 9_000_000)  # below the demonstrations' seeds
+    why = None
+    if cfg.views.in_hand_source != "nvs":
+        why = f"views={cfg.views.name} does not act on a synthesized in-hand view (use views=av_synih)"
+    elif cfg.task.get("env_name") is None:
+        why = f"task={cfg.task.name} is a recording; on-policy frames need a simulator to render the real in-hand view"
+    elif cfg.nvs.get("frozen"):
+        why = "nvs.frozen=true uses a synthesizer as it is; on-policy rounds train it further"
+    elif av_source_size(cfg):
+        why = "nvs.model.av_source_size > 0: the on-policy frames hold the policy's agent view only"
+    elif float(cfg.policy.train.get("synth_ih_prob") or 0.0) > 0:
+        why = "policy.train.synth_ih_prob > 0 trains the policy on the synthesizer the rounds train on the policy's trials"
+    if why:
+        raise ValueError(f"config nvs.onpolicy.rounds={cfg.nvs.onpolicy.rounds}: {why}")
 
 
 def default_threads(concurrent: int = 1, cores: int | None = None) -> int:

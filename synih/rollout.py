@@ -245,11 +245,13 @@ def make_eval_env(
 
 
 class Recording(NamedTuple):
-    """What a recorded trial kept: its video frames (uint8 [H, W, 3] each) and, where the in-hand
-    view is synthesized, the PSNR (dB) of the view the policy read at each query against the real one."""
+    """What a recorded trial kept: its video frames (uint8 [H, W, 3] each), where the in-hand
+    view is synthesized the PSNR (dB) of the view the policy read at each query against the real
+    one, and the ``keep`` keys of its env steps (a TensorDict [T], or None)."""
 
     frames: list
     psnr: list
+    steps: TensorDictBase | None = None
 
 
 class TrialError(NamedTuple):
@@ -267,13 +269,15 @@ class Evaluation:
     success: int64 masked array [num_seeds, repeats], 1/0 per trial, masked where the trial
     errored (``success.mean()`` and friends skip those); errors: one ``TrialError`` per masked
     trial; videos: the mp4 files written; synthesis_psnr: {(seed, repeat): [dB per query]} of the
-    recorded trials whose in-hand view was synthesized (the view against the real one).
+    recorded trials whose in-hand view was synthesized (the view against the real one); steps:
+    {(seed, repeat): TensorDict [T]} of the recorded trials' ``keep`` keys at every env step.
     """
 
     success: np.ma.MaskedArray
     errors: list[TrialError]
     videos: list[Path]
     synthesis_psnr: dict = dataclasses.field(default_factory=dict)
+    steps: dict = dataclasses.field(default_factory=dict)
 
 
 class _Runner:
@@ -284,9 +288,9 @@ class _Runner:
     run rebuilds the env."""
 
     def __init__(self, policy, base_fn: Callable[[], EnvBase], in_hand_factory, workers: int, queries: int,
-                 panels: Sequence | None = None, score: tuple | None = None):
+                 panels: Sequence | None = None, score: tuple | None = None, keep: Sequence = ()):
         self.policy, self.base_fn, self.in_hand_factory = policy, base_fn, in_hand_factory
-        self.workers, self.queries, self.panels, self.score = workers, queries, panels, score
+        self.workers, self.queries, self.panels, self.score, self.keep = workers, queries, panels, score, keep
         self.env, self.recorder, self._procs = None, None, []
         self.running: list[tuple[int, int]] = []  # the queue's trials in flight
 
@@ -298,7 +302,7 @@ class _Runner:
         self._threads = torch.get_num_threads()
         base = (ParallelEnv(self.workers, self.base_fn, mp_start_method="spawn", num_threads=self._threads)
                 if parallel else self.base_fn())
-        self.recorder = FrameRecorder(self.panels) if self.panels else None
+        self.recorder = FrameRecorder(self.panels, self.keep) if self.panels else None
         self.env = make_eval_env(self.policy, base, self.in_hand_factory, self.recorder)
         if parallel:  # started after the transforms are attached, as a first reset would
             base.start()
@@ -317,7 +321,8 @@ class _Runner:
         if self.recorder is None:
             return ok, [Recording([], []) for _ in batch]
         scores = self.recorder.query_psnr(*self.score) if self.score else [[] for _ in batch]
-        return ok, [Recording(f, p) for f, p in zip(self.recorder.frames[: len(batch)], scores)]
+        return ok, [Recording(f, p, self.recorder.kept(b))
+                    for b, (f, p) in enumerate(zip(self.recorder.frames[: len(batch)], scores))]
 
     def queue(self, todo: deque, on_done) -> None:
         """Run every trial of ``todo`` (popped as they start) on the ParallelEnv's trial queue."""
@@ -455,6 +460,7 @@ def evaluate_policy(
     retries: int = 2,
     env_fn: EnvFn = make_env,
     progress: str | None = "eval",
+    keep: Sequence = (),
 ) -> Evaluation:
     """Run every (seed, repeat) trial; see the module docstring for what a trial is.
 
@@ -465,11 +471,15 @@ def evaluate_policy(
     ``videos``: record the first that many trials (in seed, repeat order) into ``video_dir``.
     ``retries``: re-runs of a batch whose worker died. ``env_fn``: builds the base env from an
     ``EnvConfig`` (picklable for workers > 1). ``progress``: the label of a progress bar of
-    trials done with the running success count and errored trials (None: no bar).
+    trials done with the running success count and errored trials (None: no bar). ``keep``:
+    observation keys the recorded trials also keep at every env step (``Evaluation.steps``); the
+    real in-hand image is there under ``keys.IH_IMAGE_GT`` where the policy's in-hand view is synthesized.
     """
     policy = _as_policy(policy_dir_or_policy)
     seeds = [int(s) for s in seeds]
     _check_args(policy, env_config, seeds, repeats, max_steps, workers, videos, retries, video_dir)
+    if keep and not videos:
+        raise ValueError(f"evaluate_policy: keep={list(keep)} is kept by the recorded trials; videos=0 records none")
     config = dataclasses.replace(env_config, horizon=max_steps)
     queries = math.ceil(max_steps / policy.config.n_action_steps)
     trials = [(s, r) for s in seeds for r in range(repeats)]
@@ -477,6 +487,7 @@ def evaluate_policy(
     success = np.ma.masked_all((len(seeds), repeats), dtype=np.int64)
     written: list[Path] = []
     synthesis_psnr: dict = {}
+    steps: dict = {}
 
     bar = tqdm(total=len(trials), desc=progress, unit="trial", dynamic_ncols=True, disable=progress is None)
     tally = {"ok": 0, "done": 0, "errors": 0}
@@ -490,6 +501,8 @@ def evaluate_policy(
             written.append(write_mp4(path, recording.frames, fps=config.control_freq))
         if recording.psnr:
             synthesis_psnr[tuple(trial)] = recording.psnr
+        if recording.steps is not None:
+            steps[tuple(trial)] = recording.steps
 
     def show(new_errors=()):
         tally["errors"] += len(new_errors)
@@ -516,11 +529,12 @@ def evaluate_policy(
         else:
             base_fn = functools.partial(real_in_hand_env, env_fn, config)
         score = (keys.IH_IMAGE_GT, keys.IH_IMAGE) if in_hand_transform_factory is not None and not real_rendered else None
-        runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels, score)
+        runner = _Runner(policy, base_fn, in_hand_transform_factory, min(workers, len(recorded)), queries, panels, score,
+                         keep)
         errors += run(runner, recorded)
     if rest:
         runner = _Runner(policy, functools.partial(env_fn, config), in_hand_transform_factory, min(workers, len(rest)),
                          queries)
         errors += run(runner, rest)
     bar.close()
-    return Evaluation(success=success, errors=errors, videos=written, synthesis_psnr=synthesis_psnr)
+    return Evaluation(success=success, errors=errors, videos=written, synthesis_psnr=synthesis_psnr, steps=steps)

@@ -48,13 +48,18 @@ class FrameRecorder(Transform):
     (the in-hand view synthesized on query), are ``hold``-ed: the recorder's ``tap()``, placed
     after their transform, hands it each query's value (the window's latest frame), which the
     frames show until the next query, i.e. the view the policy last read.
+
+    ``keep``: further observation keys (any shape) kept at the same env steps; ``kept(b)`` gives
+    row b's as a TensorDict [T], e.g. the cameras and poses of the states a policy drove to.
     """
 
-    def __init__(self, panels: Sequence[NestedKey]):
+    def __init__(self, panels: Sequence[NestedKey], keep: Sequence[NestedKey] = ()):
         panels = list(panels)
         if not panels:
             raise ValueError("FrameRecorder: expected at least one panel key")
-        super().__init__(in_keys=panels, out_keys=[])
+        self.keep = list(dict.fromkeys(keep))
+        super().__init__(in_keys=panels + [k for k in self.keep if k not in panels], out_keys=[])
+        self.panels = panels
         self.held: list[NestedKey] = []
         self._steps: list[list[dict]] = []  # per row, per env step: {panel key: uint8 [3, H, W]}
         self._live: list[bool] = []
@@ -62,7 +67,10 @@ class FrameRecorder(Transform):
     def hold(self, keys: Sequence[NestedKey]) -> None:
         """Panels among ``keys`` come from ``tap()`` at each query instead of every env step."""
         keys = set(keys)
-        self.held = [k for k in self.in_keys if k in keys]
+        self.held = [k for k in self.panels if k in keys]
+        if set(self.held) & set(self.keep):
+            raise ValueError(f"FrameRecorder: keep={self.keep} names panels made once per query {self.held}; "
+                             "keep only keys of every env step")
 
     def tap(self) -> "HeldPanels":
         return HeldPanels(self)
@@ -74,20 +82,29 @@ class FrameRecorder(Transform):
             held, frames = {}, []
             for step in steps:
                 held.update({k: step[k] for k in self.held if k in step})
-                missing = [k for k in self.in_keys if k not in step and k not in held]
+                missing = [k for k in self.panels if k not in step and k not in held]
                 if missing:
                     raise KeyError(f"FrameRecorder: no {missing} was recorded (hold()-ed panels need the tap())")
-                frames.append(side_by_side([step[k] if k in step else held[k] for k in self.in_keys]))
+                frames.append(side_by_side([step[k] if k in step else held[k] for k in self.panels]))
             out.append(frames)
         return out
+
+    def kept(self, row: int) -> TensorDictBase | None:
+        """Row ``row``'s ``keep`` keys at every recorded env step, a TensorDict [T] (None: nothing kept)."""
+        if not self.keep or not self._steps[row]:
+            return None
+        from tensordict import TensorDict
+
+        steps = self._steps[row]
+        return TensorDict({k: torch.stack([s[k] for s in steps]) for k in self.keep}, batch_size=[len(steps)])
 
     def query_psnr(self, reference: NestedKey, held: NestedKey) -> list[list[float]]:
         """Per row, per policy query: PSNR (dB) of the held panel ``held`` (e.g. the synthesized
         in-hand view the policy read) against ``reference`` (the real one) at that query's env
         step: how good the view was along the trial the policy actually drove."""
-        if reference not in self.in_keys or held not in self.held:
+        if reference not in self.panels or held not in self.held:
             raise KeyError(f"FrameRecorder.query_psnr: expected a recorded panel and a held one, got {reference!r}, "
-                           f"{held!r} (panels {self.in_keys}, held {self.held})")
+                           f"{held!r} (panels {self.panels}, held {self.held})")
         from torchmetrics.functional.image import peak_signal_noise_ratio
 
         out = []

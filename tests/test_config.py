@@ -86,6 +86,29 @@ def test_check_config_names_the_bad_key(override, message):
     assert str(err.value).startswith(message), str(err.value)
 
 
+ONPOLICY = [
+    (["nvs.onpolicy.rounds=-1"], "config nvs.onpolicy.rounds=-1: expected an integer >= 0"),
+    (["nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=0"], "config nvs.onpolicy.trials=0: expected an integer >= 1"),
+    (["nvs.onpolicy.rounds=1", "nvs.onpolicy.seed_start=10000000"],
+     "config nvs.onpolicy.seed_start=10000000: expected an integer >= 0 and <= 9000000"),
+    (["nvs.onpolicy.rounds=1", "views=av_gtih"], "config nvs.onpolicy.rounds=1: views=av_gtih does not act on a synthesized"),
+    (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_source_size=128"],
+     "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0"),
+    (["nvs.onpolicy.rounds=1", "views=av_synih", "policy.train.synth_ih_prob=0.5"],
+     "config nvs.onpolicy.rounds=1: policy.train.synth_ih_prob > 0"),
+]
+
+
+@pytest.mark.parametrize("overrides,message", ONPOLICY, ids=[" ".join(o) for o, _ in ONPOLICY])
+def test_onpolicy_rounds_are_refused_where_they_cannot_run(overrides, message):
+    from synih.pipeline import check_config
+
+    with pytest.raises(ValueError) as err:
+        check_config(_compose("stage=nvs", *overrides))
+    assert str(err.value).startswith(message), str(err.value)
+    check_config(_compose("views=av_synih", "nvs.onpolicy.rounds=2"))  # where they can
+
+
 def test_check_config_accepts_every_default_and_profile():
     from synih.pipeline import check_config
 

@@ -594,6 +594,32 @@ def test_finer_agent_view_takes_the_agent_view_of_the_same_demonstrations_render
         FinerAgentView(buffer, load_buffer(two / "demos.hdf5"))
 
 
+def test_extra_frames_join_training_only_and_must_match_the_buffer(buffer):
+    """Frames from elsewhere (the states a policy drove to) are sampled with the demonstrations'
+    training frames; held-out frames stay the demonstrations'; other image sizes are refused."""
+    from synih.data.buffer import NVS_KEYS, WithExtraFrames
+
+    extra = buffer.frames("valid").select(*NVS_KEYS).apply(lambda x: x.as_subclass(torch.Tensor).clone())
+    extra.set(keys.IH_IMAGE, 255 - extra.get(keys.IH_IMAGE))  # marks them: no demonstration frame looks like this
+    pooled = WithExtraFrames(buffer, [extra])
+    assert pooled.splits == buffer.splits and pooled.path == buffer.path
+    held = pooled.spaced_frames("valid", 4)
+    assert torch.equal(held.get(keys.IH_IMAGE), buffer.spaced_frames("valid", 4).get(keys.IH_IMAGE))
+    n_train, n_extra = buffer.frames("train").batch_size[0], extra.batch_size[0]
+    sampled = pooled.nvs_frames("train", batch_size=512, generator=torch.Generator().manual_seed(0)).sample()
+    marked = (sampled.get(keys.IH_IMAGE).unsqueeze(1) == extra.get(keys.IH_IMAGE).unsqueeze(0)).flatten(2).all(-1).any(1)
+    share = marked.float().mean().item()
+    assert abs(share - n_extra / (n_train + n_extra)) < 0.08  # uniform over the pooled frames
+    valid = pooled.nvs_frames("valid", batch_size=64).sample()  # other splits: the buffer's own frames only
+    assert not (valid.get(keys.IH_IMAGE).unsqueeze(1) == extra.get(keys.IH_IMAGE).unsqueeze(0)).flatten(2).all(-1).any()
+    small = extra.clone()
+    small.set(keys.AV_IMAGE, small.get(keys.AV_IMAGE)[..., : SIZE // 2, : SIZE // 2].contiguous())
+    with pytest.raises(ValueError, match=r"extra frames 0 hold .*pixels.*agentview.* of shape"):
+        WithExtraFrames(buffer, [small])
+    with pytest.raises(ValueError, match="lack"):
+        WithExtraFrames(buffer, [extra.exclude(keys.T_AV_IH)])
+
+
 # ------------------------------------------------------------------ parallel paths
 @pytest.mark.slow
 def test_parallel_collection_and_rerender_match_in_process(demos, tmp_path):

@@ -291,3 +291,34 @@ def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and
     assert "[nvs] reusing" in again and "rendered" not in again
     assert "trained" not in _train(data, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
     assert "[nvs] trained" in base
+
+
+@pytest.mark.slow
+def test_an_onpolicy_round_trains_the_synthesizer_further_on_the_trials_the_policy_drives(tmp_path):
+    """nvs.onpolicy.rounds=1: the paper's dual-view policy acts on round 0's synthesized view on
+    fresh seeds with the real in-hand camera rendered; round 0's synthesizer then trains further
+    on the demonstrations plus those frames and is the one evaluated; the policies are shared and
+    a second run reuses the frames and the synthesizer."""
+    data = f"data.root={tmp_path / 'data'}"
+    base = _train(data, f"hydra.run.dir={tmp_path / 'base'}")
+    rounds = ("nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=2", "nvs.onpolicy.num_steps=4")
+    out = _train(data, *rounds, "eval.videos=1", f"hydra.run.dir={tmp_path / 'round1'}")
+    assert "[nvs] on-policy round 1: 2 trials" in out and "[nvs] round 1: trained" in out
+    assert "[policy] trained" not in out and out.count("[policy] reusing") >= 2
+    from synih.artifacts import find
+
+    (collected,) = find(tmp_path / "data" / "artifacts", "nvs_onpolicy")
+    spec = json.loads((collected / "spec.json").read_text())
+    first = json.loads((tmp_path / "base" / "results.json").read_text())
+    assert spec["synthesizer"] == first["nvs"]["artifact"] and spec["seeds"] == [1_000_000, 1_000_001]
+    assert spec["env"]["seed"] == 1_000_000  # not the evaluation's scene
+    trials = json.loads((collected / "trials.json").read_text())
+    res = json.loads((tmp_path / "round1" / "results.json").read_text())
+    (trained,) = find(tmp_path / "data" / "artifacts", "nvs", base=first["nvs"]["artifact"])
+    assert res["nvs"]["artifact"] == trained.name != first["nvs"]["artifact"]
+    assert json.loads((trained / "spec.json").read_text())["onpolicy_frames"] == [collected.name]
+    assert trials["frames"] == sum(t["frames"] for t in trials["trials"]) > 2
+    assert res["errors"] == [] and res["nvs"]["closed_loop"]["psnr"] > 0
+    again = _train(data, *rounds, "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
+    assert "[nvs] reusing" in again and "on-policy round" not in again and "trained" not in again
+    assert "[nvs] trained" in base

@@ -68,7 +68,7 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
 
     policy, cfg = tiny_policy("av_synih"), EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,), horizon=8)
     panels = [keys.AV_IMAGE, keys.IH_IMAGE_GT, keys.IH_IMAGE]
-    rec = FrameRecorder(panels)
+    rec = FrameRecorder(panels, keep=[keys.T_AV_IH, keys.IH_IMAGE_GT])
     env = make_eval_env(policy, real_in_hand_env(make_env, cfg), tiny_synthesis, rec)
     plain = make_eval_env(policy, make_env(cfg), tiny_synthesis)
     try:
@@ -94,6 +94,12 @@ def test_recorded_trial_frames_are_the_env_steps_and_the_policy_never_sees_the_r
     np.testing.assert_allclose(scores, by_hand, rtol=1e-6)  # torchmetrics rounds its log differently
     with pytest.raises(KeyError, match="query_psnr"):
         rec.query_psnr(keys.IH_IMAGE, keys.IH_IMAGE_GT)  # the real view is not held
+    # kept keys: the same env steps as the frames (a panel kept too is kept once, as recorded)
+    kept = rec.kept(0)
+    assert kept.batch_size == (9,) and set(kept.keys(True, True)) == {keys.T_AV_IH, keys.IH_IMAGE_GT}
+    assert all(np.array_equal(kept[t][keys.IH_IMAGE_GT].permute(1, 2, 0).numpy(), frames[t][:, 32:64]) for t in range(9))
+    assert torch.equal(kept[4][keys.T_AV_IH], recorded[0]["next"][keys.T_AV_IH][-1])  # stacked for the synthesizer
+    assert not torch.equal(kept[0][keys.T_AV_IH], kept[8][keys.T_AV_IH])  # the gripper moved
 
 
 def test_evaluate_policy_renders_the_in_hand_camera_for_the_recorded_trials_only(tmp_path, monkeypatch):

@@ -12,7 +12,8 @@ Consumers:
 - :class:`PolicyWindows` (policy): ``obs_horizon`` observations and ``pred_horizon`` actions per
   sample, padded at episode edges like diffusion_policy's ``SequenceSampler``.
 - :meth:`DemoBuffer.nvs_frames` (NVS training): a ``TensorDictReplayBuffer`` of single frames;
-  :class:`MultiTaskFrames` pools several tasks' frames for a multi-task prior.
+  :class:`MultiTaskFrames` pools several tasks' frames for a multi-task prior,
+  :class:`WithExtraFrames` adds frames of other states (those a policy drove to).
 """
 
 from __future__ import annotations
@@ -293,6 +294,40 @@ class MultiTaskFrames:
         """Replay buffer over the frames of every task's ``split`` (read into memory), each
         limited to its first ``num_episodes`` demonstrations if given."""
         parts = [b.nvs_source(split, num_episodes) for b in self.buffers.values()]
+        return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
+
+
+class WithExtraFrames:
+    """A task's buffer plus frames from elsewhere for synthesizer training, e.g. those of the
+    states the policy itself drove to (:mod:`synih.onpolicy`): training samples the pooled frames
+    uniformly, while held-out frames stay the buffer's, so validation scores remain those of the
+    demonstrations. Offers what the NVS trainer reads of a :class:`DemoBuffer`. Each extra part is
+    a TensorDict [N] holding ``NVS_KEYS`` at the buffer's image sizes (checked on construction)."""
+
+    def __init__(self, buffer: DemoBuffer, extra: list[TensorDict]):
+        if not extra:
+            raise ValueError(f"WithExtraFrames({buffer.path}): expected at least one set of extra frames")
+        self.buffer, self.path, self.splits = buffer, buffer.path, buffer.splits
+        ref = buffer.frames(buffer.splits[0])
+        for i, part in enumerate(extra):
+            missing = [k for k in NVS_KEYS if k not in part.keys(True, True)]
+            if missing or part.batch_dims != 1:
+                raise ValueError(f"WithExtraFrames({buffer.path}): extra frames {i} have batch {tuple(part.batch_size)} "
+                                 f"and lack {missing}; expected a TensorDict [N] with {list(NVS_KEYS)}")
+            for k in (keys.AV_IMAGE, keys.IH_IMAGE):
+                if part.get(k).shape[1:] != ref.get(k).shape[1:]:
+                    raise ValueError(f"WithExtraFrames({buffer.path}): extra frames {i} hold {k} of shape "
+                                     f"{tuple(part.get(k).shape[1:])}, the buffer {tuple(ref.get(k).shape[1:])}")
+        self.extra = [part.select(*NVS_KEYS) for part in extra]
+
+    def spaced_frames(self, split: str = "valid", count: int | None = None) -> TensorDict:
+        return self.buffer.spaced_frames(split, count)
+
+    def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None,
+                   num_episodes: int | None = None) -> TensorDictReplayBuffer:
+        """Replay buffer over the buffer's ``split`` (its first ``num_episodes`` demonstrations if
+        given) and, for the train split, every extra frame (all read into memory)."""
+        parts = [self.buffer.nvs_source(split, num_episodes), *(self.extra if split == "train" else [])]
         return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
 
 

@@ -922,8 +922,8 @@ def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
     record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,
               "prior_tasks": pretrain_tasks(cfg), "adaptation": nvs_adaptation(cfg),
               "num_demos": cfg.nvs.train.get("num_demos"), "train_demos": int(cfg.nvs.train.get("num_demos") or available),
-              "train_steps": int(cfg.nvs.train.num_steps),
-              "model": str(nvs_dir), **metrics}
+              "train_steps": int(cfg.nvs.train.num_steps) + onpolicy_rounds(cfg) * onpolicy_settings(cfg)["num_steps"],
+              "onpolicy_rounds": onpolicy_rounds(cfg), "model": str(nvs_dir), **metrics}
     path = run_dir() / "nvs_metrics.json"
     write_json(path, record)
     base = metrics["baselines"]["mean_train_ih"]

@@ -68,6 +68,7 @@ nvs:                 # shared by every nvs= (the group file holds the model, tra
     trials: 40        #   renders the real in-hand camera along the way, and the synthesizer trains num_steps more
     seed_start: 1000000  #   steps on the demonstrations plus every round's frames (0 rounds: demonstrations alone)
     num_steps: 2000
+    share: null       # the fraction of each batch from the rounds' frames (null: uniform over all, by count)
   train:
     num_demos: null   # train on the first N training demonstrations only (null: all)
     hide_gripper_prob: 0.0  # cover the gripper in this fraction of the training agent views (the pose must place it)

@@ -255,6 +255,8 @@ def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
         nvs.pop("pretrain", None)
     if not onpolicy_rounds(cfg):
         nvs.pop("onpolicy", None)
+    elif isinstance(nvs.get("onpolicy"), dict) and nvs["onpolicy"].get("share") is None:
+        nvs["onpolicy"].pop("share", None)  # uniform pooling: the key rounds had before the setting existed
     train = nvs.get("train") if isinstance(nvs.get("train"), dict) else {}
     if train.get("num_demos") is None:
         train.pop("num_demos", None)
@@ -428,10 +430,12 @@ def frozen_nvs(cfg: DictConfig) -> Path:
 
 # ------------------------------------------------------------------------ on-policy rounds
 def onpolicy_settings(cfg: DictConfig) -> dict:
-    """``nvs.onpolicy`` as plain values: rounds, trials (per round), seed_start, num_steps."""
+    """``nvs.onpolicy`` as plain values: rounds, trials (per round), seed_start, num_steps, share."""
     node = _plain(cfg.nvs.get("onpolicy")) or {}
+    share = node.get("share")
     return {"rounds": int(node.get("rounds") or 0), "trials": int(node.get("trials") or 0),
-            "seed_start": int(node.get("seed_start") or 0), "num_steps": int(node.get("num_steps") or 0)}
+            "seed_start": int(node.get("seed_start") or 0), "num_steps": int(node.get("num_steps") or 0),
+            "share": None if share is None else float(share)}
 
 
 def onpolicy_rounds(cfg: DictConfig) -> int:
@@ -499,7 +503,8 @@ def stage_onpolicy(cfg: DictConfig) -> Path:
 def stage_nvs_onpolicy(cfg: DictConfig) -> Path:
     """Train (or reuse) the synthesizer of round ``nvs.onpolicy.rounds`` (DAgger on the
     synthesizer): the previous round's synthesizer trained ``nvs.onpolicy.num_steps`` more steps
-    on the demonstrations pooled with the frames of every round so far (:func:`stage_onpolicy`).
+    on the demonstrations pooled with the frames of every round so far (:func:`stage_onpolicy`),
+    uniformly or with ``nvs.onpolicy.share`` of each batch from the latter.
     Validation stays on the held-out demonstrations. Returns its model directory."""
     from synih.artifacts import Artifact
     from synih.data.buffer import WithExtraFrames
@@ -517,7 +522,7 @@ def stage_nvs_onpolicy(cfg: DictConfig) -> Path:
         return art.dir / "nvs"
     _, trainer_cfg = nvs_configs(cfg)
     trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=onpolicy_settings(cfg)["num_steps"])
-    frames = WithExtraFrames(buffer, [load_onpolicy_frames(d) for d in collected])
+    frames = WithExtraFrames(buffer, [load_onpolicy_frames(d) for d in collected], share=onpolicy_settings(cfg)["share"])
     train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}-onpolicy{rounds}", trainer_cfg.num_steps, "nvs",
                  lambda d, logger: train_nvs(frames, None, trainer_cfg, d, logger=logger, base_dir=base),
                  f"[nvs] round {rounds}: trained {base} further on {sum(f.batch_size[0] for f in frames.extra)} "
@@ -1043,6 +1048,7 @@ def check_onpolicy(cfg: DictConfig) -> None:
     _setting(cfg, "nvs.onpolicy.trials", int, 1)
     _setting(cfg, "nvs.onpolicy.num_steps", int, 1)
     _setting(cfg, "nvs.onpolicy.seed_start", int, 0, 9_000_000)  # below the demonstrations' seeds
+    _setting(cfg, "nvs.onpolicy.share", float, 0.01, 0.99, none_ok=True)
     why = None
     if cfg.views.in_hand_source != "nvs":
         why = f"views={cfg.views.name} does not act on a synthesized in-hand view (use views=av_synih)"

@@ -91,6 +91,8 @@ ONPOLICY = [
     (["nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=0"], "config nvs.onpolicy.trials=0: expected an integer >= 1"),
     (["nvs.onpolicy.rounds=1", "nvs.onpolicy.seed_start=10000000"],
      "config nvs.onpolicy.seed_start=10000000: expected an integer >= 0 and <= 9000000"),
+    (["nvs.onpolicy.rounds=1", "nvs.onpolicy.share=1.5"],
+     "config nvs.onpolicy.share=1.5: expected a number >= 0.01 and <= 0.99 (or null)"),
     (["nvs.onpolicy.rounds=1", "views=av_gtih"], "config nvs.onpolicy.rounds=1: views=av_gtih does not act on a synthesized"),
     (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_source_size=128"],
      "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0"),

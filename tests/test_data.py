@@ -612,6 +612,14 @@ def test_extra_frames_join_training_only_and_must_match_the_buffer(buffer):
     assert abs(share - n_extra / (n_train + n_extra)) < 0.08  # uniform over the pooled frames
     valid = pooled.nvs_frames("valid", batch_size=64).sample()  # other splits: the buffer's own frames only
     assert not (valid.get(keys.IH_IMAGE).unsqueeze(1) == extra.get(keys.IH_IMAGE).unsqueeze(0)).flatten(2).all(-1).any()
+    shared = WithExtraFrames(buffer, [extra], share=0.25).nvs_frames("train", batch_size=8,
+                                                                      generator=torch.Generator().manual_seed(0))
+    for _ in range(3):  # a fixed share of every batch: 2 of 8 extra, the last ones
+        batch = shared.sample().get(keys.IH_IMAGE)
+        hit = (batch.unsqueeze(1) == extra.get(keys.IH_IMAGE).unsqueeze(0)).flatten(2).all(-1).any(1)
+        assert hit.tolist() == [False] * 6 + [True] * 2
+    with pytest.raises(ValueError, match=r"share=1.0, expected a fraction in \(0, 1\)"):
+        WithExtraFrames(buffer, [extra], share=1.0)
     small = extra.clone()
     small.set(keys.AV_IMAGE, small.get(keys.AV_IMAGE)[..., : SIZE // 2, : SIZE // 2].contiguous())
     with pytest.raises(ValueError, match=r"extra frames 0 hold .*pixels.*agentview.* of shape"):

@@ -302,11 +302,16 @@ class WithExtraFrames:
     states the policy itself drove to (:mod:`synih.onpolicy`): training samples the pooled frames
     uniformly, while held-out frames stay the buffer's, so validation scores remain those of the
     demonstrations. Offers what the NVS trainer reads of a :class:`DemoBuffer`. Each extra part is
-    a TensorDict [N] holding ``NVS_KEYS`` at the buffer's image sizes (checked on construction)."""
+    a TensorDict [N] holding ``NVS_KEYS`` at the buffer's image sizes (checked on construction).
+    ``share``: instead, this fraction of every training batch comes from the extra frames (e.g. to
+    keep the demonstrations' weight when the extra frames outnumber them)."""
 
-    def __init__(self, buffer: DemoBuffer, extra: list[TensorDict]):
+    def __init__(self, buffer: DemoBuffer, extra: list[TensorDict], share: float | None = None):
         if not extra:
             raise ValueError(f"WithExtraFrames({buffer.path}): expected at least one set of extra frames")
+        if share is not None and not 0.0 < float(share) < 1.0:
+            raise ValueError(f"WithExtraFrames({buffer.path}): share={share}, expected a fraction in (0, 1) or None")
+        self.share = None if share is None else float(share)
         self.buffer, self.path, self.splits = buffer, buffer.path, buffer.splits
         ref = buffer.frames(buffer.splits[0])
         for i, part in enumerate(extra):
@@ -326,9 +331,28 @@ class WithExtraFrames:
     def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None,
                    num_episodes: int | None = None) -> TensorDictReplayBuffer:
         """Replay buffer over the buffer's ``split`` (its first ``num_episodes`` demonstrations if
-        given) and, for the train split, every extra frame (all read into memory)."""
-        parts = [self.buffer.nvs_source(split, num_episodes), *(self.extra if split == "train" else [])]
-        return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
+        given) and, for the train split, every extra frame (all read into memory); with ``share``
+        the two are sampled apart, ``round(share * batch_size)`` (at least 1) frames of each batch extra."""
+        plain = lambda td: td.apply(lambda x: x.as_subclass(torch.Tensor))  # noqa: E731
+        own = self.buffer.nvs_source(split, num_episodes)
+        if split != "train":
+            return frame_replay(own, batch_size, generator)
+        extra = torch.cat([plain(p) for p in self.extra])
+        if self.share is None:
+            return frame_replay(torch.cat([plain(own), extra]), batch_size, generator)
+        k = min(max(1, round(self.share * batch_size)), batch_size - 1)
+        return SharedBatches(frame_replay(own, batch_size - k, generator), frame_replay(extra, k, generator))
+
+
+class SharedBatches:
+    """Batches of two replay buffers side by side: ``sample()`` is ``a``'s batch then ``b``'s (a fixed
+    share of each batch from each source)."""
+
+    def __init__(self, a: TensorDictReplayBuffer, b: TensorDictReplayBuffer):
+        self.a, self.b = a, b
+
+    def sample(self) -> TensorDict:
+        return torch.cat([self.a.sample(), self.b.sample()])
 
 
 class WindowSampler(Sampler):

@@ -193,7 +193,7 @@ class DemoBuffer:
         frames = self.frames(split)
         n = frames.batch_size[0]
         k = n if count is None else min(int(count), n)
-        return frames[torch.linspace(0, n - 1, k).round().long()].apply(lambda x: x.as_subclass(torch.Tensor))
+        return plain(frames[torch.linspace(0, n - 1, k).round().long()])
 
     def episodes(self, split: str = "train") -> torch.Tensor:
         """[E, 2] flat (start, end) of each episode in ``split``."""
@@ -217,7 +217,7 @@ class DemoBuffer:
             raise ValueError(f"{self.path}: num_episodes={num_episodes}, expected 1..{len(bounds)} "
                              f"(the demonstrations of its {split!r} split)")
         index = torch.cat([torch.arange(s, e) for s, e in bounds[: int(num_episodes)].tolist()])
-        return frames[index].apply(lambda x: x.as_subclass(torch.Tensor))
+        return plain(frames[index])
 
     def nvs_frames(self, split: str = "train", batch_size: int = 64, generator=None,
                    num_episodes: int | None = None) -> TensorDictReplayBuffer:
@@ -259,6 +259,11 @@ class FinerAgentView(DemoBuffer):
             self._frames[split] = frames
 
 
+def plain(frames: TensorDict) -> TensorDict:
+    """``frames`` with plain tensors (a memmap TensorDict's leaves are MemoryMappedTensors)."""
+    return frames.apply(lambda x: x.as_subclass(torch.Tensor))
+
+
 def frame_replay(frames: TensorDict, batch_size: int, generator=None) -> TensorDictReplayBuffer:
     """Uniform random single-frame batches [B] of ``frames`` [N] (TorchRL storage and sampler)."""
     return TensorDictReplayBuffer(storage=TensorStorage(frames), sampler=RandomSampler(), batch_size=batch_size,
@@ -294,7 +299,7 @@ class MultiTaskFrames:
         """Replay buffer over the frames of every task's ``split`` (read into memory), each
         limited to its first ``num_episodes`` demonstrations if given."""
         parts = [b.nvs_source(split, num_episodes) for b in self.buffers.values()]
-        return frame_replay(torch.cat([p.apply(lambda x: x.as_subclass(torch.Tensor)) for p in parts]), batch_size, generator)
+        return frame_replay(torch.cat([plain(p) for p in parts]), batch_size, generator)
 
 
 class WithExtraFrames:
@@ -333,7 +338,6 @@ class WithExtraFrames:
         """Replay buffer over the buffer's ``split`` (its first ``num_episodes`` demonstrations if
         given) and, for the train split, every extra frame (all read into memory); with ``share``
         the two are sampled apart, ``round(share * batch_size)`` (at least 1) frames of each batch extra."""
-        plain = lambda td: td.apply(lambda x: x.as_subclass(torch.Tensor))  # noqa: E731
         own = self.buffer.nvs_source(split, num_episodes)
         if split != "train":
             return frame_replay(own, batch_size, generator)
@@ -482,7 +486,7 @@ class PolicyWindows:
         cur = obs_idx[:, -1]
         out.set(schema.EPISODE, self.frames.get(schema.EPISODE)[cur].as_subclass(torch.Tensor))
         out.set(schema.STEP, self.frames.get(schema.STEP)[cur].as_subclass(torch.Tensor))
-        return out.apply(lambda x: x.as_subclass(torch.Tensor))
+        return plain(out)
 
     def window(self, w) -> TensorDict:
         """The ``w``-th windows deterministically (int or LongTensor [B])."""

@@ -3,7 +3,7 @@
     python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
 
 Run from the synih checkout: ``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` of the
-current directory (calibration, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_gripper_crop, nvs_resolution, nvs_steps, nvs_source_size,
+current directory (calibration, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_gripper_crop, nvs_resolution, nvs_steps, nvs_source_size, nvs_onpolicy, nvs_warp,
 crop, backbone, pretrained_vs_finetuned)::
 
     title: what the sweep asks
@@ -339,7 +339,7 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.images import image_grid, write_png
-    from synih.pipeline import av_source_size, demos_path, nvs_buffer, resolve_device, stage_nvs
+    from synih.pipeline import av_source_size, av_warp, demos_path, nvs_buffer, resolve_device, stage_nvs
     from synih.transforms import SynthesisFactory
 
     synthesized = set(synthesized_views(ablation.views))
@@ -355,7 +355,9 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
         synthesis = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device),
                                      out_hw=tuple(inputs.get(keys.AV_IMAGE).shape[-2:]))()
         own = inputs.clone()
-        if av_source_size(cfg):  # this synthesizer reads the agent view rendered finer
+        if av_warp(cfg):  # this synthesizer reads the agent view reprojected into the in-hand camera
+            own.set(keys.AV_WARP, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
+        elif av_source_size(cfg):  # this synthesizer reads the agent view rendered finer
             own.set(keys.AV_IMAGE_NVS, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
         columns.append(synthesis.module(own).get(keys.IH_IMAGE).cpu())
     return write_png(path, image_grid(columns))

@@ -1,5 +1,5 @@
 """Image helpers shared by import, evaluation, training and deployment: resizing, grids, PNG files,
-hiding the gripper in agent views, cropping them around it."""
+hiding the gripper in agent views, cropping them around it, reprojecting them into another camera."""
 
 from __future__ import annotations
 
@@ -120,6 +120,51 @@ def crop_around_point(images: torch.Tensor, T_a_b: torch.Tensor, fovy: torch.Ten
     grid = F.affine_grid(theta, (b, 3, size, size), align_corners=False)
     out = F.grid_sample(x, grid.to(x.device), mode="bilinear", padding_mode="zeros", align_corners=False)
     return out * in_front.to(out.device, out.dtype)[:, None, None, None]
+
+
+def reproject(images: torch.Tensor, depth: torch.Tensor, fovy_a: torch.Tensor, T_a_b: torch.Tensor,
+              fovy_b: torch.Tensor, size: int) -> torch.Tensor:
+    """Camera a's ``images`` [B, 3, H, W] (uint8) seen from camera b, by their ``depth`` [B, 1, H, W]
+    (metres along a's optical axis): every pixel of a is lifted to its 3-D point and drawn where
+    that point lands in b's [size, size] image; the nearest point wins a pixel, and a pixel no
+    point lands on stays 0. Returns uint8 [B, 3, size, size]. ``T_a_b`` [B, 4, 4] OpenCV (pose of
+    b in a's frame), ``fovy_a`` / ``fovy_b`` [B] or [B, 1] radians (square pixels, principal points
+    at the centres). With a = the agent view and b = the in-hand camera this puts what the agent
+    view sees where the wrist camera would see it: the object's place is geometry, not a guess."""
+    if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"reproject: images must be uint8 [B, 3, H, W], got {images.dtype} {tuple(images.shape)}")
+    b, _, h, w = images.shape
+    if tuple(depth.shape) != (b, 1, h, w):
+        raise ValueError(f"reproject: depth must be [{b}, 1, {h}, {w}] like the images, got {tuple(depth.shape)}")
+    if size < 1:
+        raise ValueError(f"reproject: size={size}, expected >= 1")
+    dev = images.device
+    T = T_a_b.to(dev, torch.float64)
+    d = depth.to(dev, torch.float64).reshape(b, -1)
+    fa = 0.5 * h / torch.tan(0.5 * fovy_a.to(dev, torch.float64).reshape(-1))
+    fb = 0.5 * size / torch.tan(0.5 * fovy_b.to(dev, torch.float64).reshape(-1))
+    ys, xs = torch.meshgrid(torch.arange(h, device=dev) + 0.5 - 0.5 * h, torch.arange(w, device=dev) + 0.5 - 0.5 * w,
+                            indexing="ij")
+    pts = torch.stack([xs.reshape(1, -1) * d / fa[:, None], ys.reshape(1, -1) * d / fa[:, None], d], -1)  # [B, HW, 3]
+    R, t = T[:, :3, :3], T[:, :3, 3]  # b's pose in a: a point p_a is R^T (p_a - t) in b
+    p = torch.einsum("bji,bnj->bni", R, pts - t[:, None, :])
+    z = p[..., 2]
+    safe = z.clamp_min(1e-6)
+    u = torch.floor(fb[:, None] * p[..., 0] / safe + 0.5 * size).long()
+    v = torch.floor(fb[:, None] * p[..., 1] / safe + 0.5 * size).long()
+    ok = (z > 1e-3) & (d > 0) & torch.isfinite(d) & (u >= 0) & (u < size) & (v >= 0) & (v < size)
+    target = (torch.arange(b, device=dev)[:, None] * size * size + v * size + u)[ok]
+    zbuf = torch.full((b * size * size,), float("inf"), dtype=torch.float64, device=dev)
+    zbuf.scatter_reduce_(0, target, z[ok], reduce="amin")
+    source = torch.arange(b * h * w, device=dev).reshape(b, -1)[ok]
+    nearest = z[ok] == zbuf[target]  # ties (equal depths) go to the last source pixel: deterministic
+    winner = torch.full((b * size * size,), -1, dtype=torch.long, device=dev)
+    winner.scatter_reduce_(0, target[nearest], source[nearest], reduce="amax")
+    colours = images.permute(0, 2, 3, 1).reshape(b * h * w, 3)
+    out = torch.zeros(b * size * size, 3, dtype=torch.uint8, device=dev)
+    hit = winner >= 0
+    out[hit] = colours[winner[hit]]
+    return out.reshape(b, size, size, 3).permute(0, 3, 1, 2).contiguous()
 
 
 def write_png(path: Path, image: np.ndarray) -> Path:

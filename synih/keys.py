@@ -19,6 +19,10 @@ IH_IMAGE_GT = ("pixels_gt", EYE_IN_HAND)
 # The agent view rendered a second time at the synthesizer's own input size
 # (EnvConfig.nvs_image_size = NVSConfig.av_source_size): never a policy input.
 AV_IMAGE_NVS = ("pixels_nvs", AGENTVIEW)
+# The agent view reprojected into the in-hand camera by its depth (synih.images.reproject), uint8
+# [3, S, S] at S = EnvConfig.nvs_warp_size = the synthesizer's size (NVSConfig.av_warp): the
+# synthesizer's input, never a policy input.
+AV_WARP = ("pixels_warp", AGENTVIEW)
 
 # Proprioception (float32): eef position [3], eef quaternion xyzw [4], gripper qpos [2].
 EEF_POS = ("proprio", "eef_pos")

@@ -149,6 +149,59 @@ def av_source_size(cfg: DictConfig) -> int:
     return int((cfg.nvs.get("model") or {}).get("av_source_size") or 0)
 
 
+def av_warp(cfg: DictConfig) -> bool:
+    """``nvs.model.av_warp``: the synthesizer reads the agent view reprojected into the in-hand camera."""
+    return bool((cfg.nvs.get("model") or {}).get("av_warp"))
+
+
+def nvs_model_size(cfg: DictConfig) -> int:
+    """The synthesizer's image size (``nvs.model.image_size``, else its preset's)."""
+    from synih.modules.nvs import NVSConfig
+
+    size = (cfg.nvs.get("model") or {}).get("image_size")
+    return int(size) if size else NVSConfig.preset(cfg.nvs.get("preset", "small")).image_size
+
+
+def nvs_env_settings(cfg: DictConfig) -> dict:
+    """The ``EnvConfig`` fields the synthesizer's extra inputs need: the finer agent view
+    (``nvs_image_size``) and the reprojected one (``nvs_warp_size``, at the model's size)."""
+    out = {}
+    if av_source_size(cfg):
+        out["nvs_image_size"] = av_source_size(cfg)
+    if av_warp(cfg):
+        out["nvs_warp_size"] = nvs_model_size(cfg)
+    return out
+
+
+def reprojected_views(cfg: DictConfig, buffer) -> Path:
+    """The agent views of ``buffer``'s demonstrations reprojected into the in-hand camera (replayed
+    from their states, :func:`synih.data.rerender.render_warps`) at the synthesizer's size, from
+    the agent view at ``nvs.model.av_source_size`` (else the demonstrations' own):
+    ``demos.warp<size>[.from<source>px]`` beside ``demos.hdf5``, rendered once and again when the
+    demonstrations change (``<name>.source.json``)."""
+    from synih.artifacts import file_lock
+    from synih.data.buffer import fingerprint
+    from synih.data.rerender import render_warps
+    from synih.files import write_json
+
+    size, source = nvs_model_size(cfg), av_source_size(cfg)
+    if cfg.task.get("env_name") is None:
+        raise ValueError(f"nvs.model.av_warp: task={cfg.task.name} is a recording, not a simulated task; its agent "
+                         "view's depth cannot be rendered")
+    src = ensure_demos(cfg)
+    path = src.with_name(f"{src.stem}.warp{size}" + (f".from{source}px" if source else ""))
+    record = path.with_name(path.name + ".source.json")
+    with file_lock(path.with_name(path.name + ".lock"), f"the reprojection of {src}"):
+        want = fingerprint(src)
+        if path.exists() and record.exists() and json.loads(record.read_text()) == want:
+            return path
+        order = {split: buffer.demo_names(split) for split in buffer.splits}
+        done = render_warps(src, path, order, size, source or None, workers=max(1, int(cfg.collect.workers)))
+        write_json(record, want)
+        print(f"[nvs] reprojected {done['frames']} agent views into the in-hand camera in {done['seconds']:.0f} s -> {path}")
+    return path
+
+
 def rendered_demos(cfg: DictConfig, size: int) -> Path:
     """The task's demonstrations re-rendered from their states at ``size`` px, ``demos.<size>px.hdf5``
     beside ``demos.hdf5``: rendered once (jobs sharing ``data.root`` take turns) and again when
@@ -177,8 +230,14 @@ def rendered_demos(cfg: DictConfig, size: int) -> Path:
 def nvs_buffer(cfg: DictConfig):
     """The synthesizer's frames and the demonstrations' fingerprint: the task's buffer, its agent
     views taken from the demonstrations re-rendered at ``nvs.model.av_source_size`` where set
-    (:class:`synih.data.buffer.FinerAgentView`; the in-hand target stays the policy's)."""
+    (:class:`synih.data.buffer.FinerAgentView`), or reprojected into the in-hand camera with
+    ``nvs.model.av_warp`` (:class:`synih.data.buffer.ReprojectedAgentView`); the in-hand target
+    stays the policy's."""
     buffer, fp = _buffer(cfg)
+    if av_warp(cfg):
+        from synih.data.buffer import ReprojectedAgentView
+
+        return ReprojectedAgentView(buffer, reprojected_views(cfg, buffer)), fp
     size = av_source_size(cfg)
     if not size:
         return buffer, fp
@@ -232,10 +291,10 @@ def _drop_unused_hiding(train: dict) -> dict:
 
 def _model_spec(model: dict | None) -> dict:
     """``nvs.model`` as it shapes the synthesizer: ``av_crop: 0`` (the full agent view alone) and
-    ``av_source_size: 0`` (the policy's agent view) are left out, so those models keep the
+    ``av_source_size: 0`` (the policy's agent view) and ``av_warp: false`` are left out, so those models keep the
     artifact keys they had before the settings existed."""
     model = dict(model or {})
-    for key in ("av_crop", "av_source_size"):
+    for key in ("av_crop", "av_source_size", "av_warp"):
         if not model.get(key):
             model.pop(key, None)
     return model
@@ -568,9 +627,9 @@ def stage_nvs_prior(cfg: DictConfig) -> Path:
     from synih.training.nvs_trainer import train_nvs
 
     tasks = pretrain_tasks(cfg)
-    if av_source_size(cfg):
-        raise ValueError("nvs.pretrain.tasks with nvs.model.av_source_size: the prior trains on each task's demos.hdf5 "
-                         "at env.image_size; leave av_source_size at 0 for a prior")
+    if av_source_size(cfg) or av_warp(cfg):
+        raise ValueError("nvs.pretrain.tasks with nvs.model.av_source_size or av_warp: the prior trains on each task's "
+                         "demos.hdf5 at env.image_size; leave av_source_size at 0 and av_warp false for a prior")
     paths = {task: prior_demos(cfg, task) for task in tasks}
     nvs_cfg, trainer_cfg, train = prior_configs(cfg)
     spec = {"tasks": tasks, "data": {task: fingerprint(p) for task, p in paths.items()},
@@ -754,8 +813,8 @@ def evaluate(cfg: DictConfig, policy_id: str, policy, transform, label: str, vid
     if transform is None:
         return evaluate_cached(cfg.artifacts.root, policy_id, policy, eval_env_config(cfg), **kw)
     env_config = eval_env_config(cfg)
-    if cfg.views.in_hand_source == "nvs" and av_source_size(cfg):  # the synthesizer's finer agent view
-        env_config = dataclasses.replace(env_config, nvs_image_size=av_source_size(cfg))
+    if cfg.views.in_hand_source == "nvs":  # the synthesizer's own inputs: a finer or reprojected agent view
+        env_config = dataclasses.replace(env_config, **nvs_env_settings(cfg))
     return evaluate_policy(policy, env_config, in_hand_transform_factory=transform, **kw)
 
 
@@ -895,7 +954,8 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     kw = synthesis_kwargs(dict(_plain(cfg.nvs.sampler) or {}))
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
                      sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
-                     latency_steps=(), lpips=False, hide_gripper=cfg.eval.get("nvs_hide_gripper"),
+                     latency_steps=(), lpips=False,
+                     hide_gripper=None if av_warp(cfg) else cfg.eval.get("nvs_hide_gripper"),  # it reads no agent view
                      hide_gripper_decoys=int(cfg.eval.get("nvs_hide_gripper_decoys") or 0))
     nvs, hidden = m["metrics"].pop("nvs"), m["metrics"].pop("nvs_gripper_hidden", None)
     scores = ("psnr", "ssim", "psnr_mask", "ssim_mask")
@@ -1033,11 +1093,26 @@ def check_config(cfg: DictConfig) -> None:
             for task in pretrain_tasks(cfg):
                 prior_demos(cfg, task)
         check_onpolicy(cfg)
+        check_av_warp(cfg)
         sampler = cfg.nvs.get("sampler") or {}
         if sampler.get("name", "ddim") not in SAMPLER_NAMES:
             raise ValueError(f"config nvs.sampler.name={sampler.get('name')!r}: expected one of {SAMPLER_NAMES}")
         _setting(cfg, "nvs.sampler.num_steps", int, 1, none_ok=True)
         _setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
+
+
+def check_av_warp(cfg: DictConfig) -> None:
+    """``nvs.model.av_warp`` needs the agent view's depth (a simulated task) and an agent view to
+    hide the gripper in or to crop, neither of which the reprojected view is."""
+    if not av_warp(cfg):
+        return
+    why = None
+    if cfg.task.get("env_name") is None:
+        why = f"task={cfg.task.name} is a recording; the agent view's depth is rendered by the simulator"
+    elif float(cfg.nvs.train.get("hide_gripper_prob") or 0.0) > 0:
+        why = "nvs.train.hide_gripper_prob > 0 hides the gripper in the agent view, which this synthesizer never reads"
+    if why:
+        raise ValueError(f"config nvs.model.av_warp=true: {why}")
 
 
 def check_onpolicy(cfg: DictConfig) -> None:
@@ -1056,8 +1131,8 @@ def check_onpolicy(cfg: DictConfig) -> None:
         why = f"task={cfg.task.name} is a recording; on-policy frames need a simulator to render the real in-hand view"
     elif cfg.nvs.get("frozen"):
         why = "nvs.frozen=true uses a synthesizer as it is; on-policy rounds train it further"
-    elif av_source_size(cfg):
-        why = "nvs.model.av_source_size > 0: the on-policy frames hold the policy's agent view only"
+    elif av_source_size(cfg) or av_warp(cfg):
+        why = "nvs.model.av_source_size > 0 or av_warp: the on-policy frames hold the policy's agent view only"
     elif float(cfg.policy.train.get("synth_ih_prob") or 0.0) > 0:
         why = "policy.train.synth_ih_prob > 0 trains the policy on the synthesizer the rounds train on the policy's trials"
     if why:

@@ -191,7 +191,8 @@ class SynthesisFactory:
     """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
     where the batched env's observations arrive); keeps the time spent per synthesized frame.
     ``out_hw``: the policy's image size (default: the agent view's). A model with
-    ``av_source_size`` reads ``keys.AV_IMAGE_NVS`` (``EnvConfig.nvs_image_size``)."""
+    ``av_source_size`` reads ``keys.AV_IMAGE_NVS`` (``EnvConfig.nvs_image_size``), one with
+    ``av_warp`` ``keys.AV_WARP`` (``EnvConfig.nvs_warp_size``)."""
 
     def __init__(self, nvs_dir: str, sampler: dict, device: str, out_hw: tuple[int, int] | None = None):
         self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
@@ -203,8 +204,8 @@ class SynthesisFactory:
         if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
             raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
                              "factory from the student's directory (python train.py stage=distill)")
-        # a model trained on a finer agent view reads the env's second render of it
-        av = keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
+        # a model trained on a finer agent view, or on its reprojection, reads the env's extra render
+        av = keys.AV_WARP if model.config.av_warp else keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
         module = NVSModule(model, **synthesis_kwargs(self.sampler), out_hw=self.out_hw,
                            in_keys=(av, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)))
         transform = SynthesizeInHand(module, device=self.device)

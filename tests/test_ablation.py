@@ -42,7 +42,7 @@ from synih.transforms import PerturbPose, SynthesizeInHand
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
 TINY = TINY_NVS
 JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "nvs_pose_map": 3, "nvs_hidden_gripper": 3,
-        "nvs_gripper_crop": 2, "nvs_steps": 3, "nvs_source_size": 2, "nvs_onpolicy": 4,
+        "nvs_gripper_crop": 2, "nvs_steps": 3, "nvs_source_size": 2, "nvs_onpolicy": 4, "nvs_warp": 2,
         "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 4}
 
 

@@ -95,10 +95,30 @@ ONPOLICY = [
      "config nvs.onpolicy.share=1.5: expected a number >= 0.01 and <= 0.99 (or null)"),
     (["nvs.onpolicy.rounds=1", "views=av_gtih"], "config nvs.onpolicy.rounds=1: views=av_gtih does not act on a synthesized"),
     (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_source_size=128"],
-     "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0"),
+     "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0 or av_warp"),
+    (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_warp=true", "nvs.model.av_crop=0"],
+     "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0 or av_warp"),
     (["nvs.onpolicy.rounds=1", "views=av_synih", "policy.train.synth_ih_prob=0.5"],
      "config nvs.onpolicy.rounds=1: policy.train.synth_ih_prob > 0"),
 ]
+
+
+AV_WARP = [
+    (["nvs.model.av_warp=true", "nvs.model.av_crop=0", "nvs.train.hide_gripper_prob=0.5"],
+     "config nvs.model.av_warp=true: nvs.train.hide_gripper_prob > 0"),
+    (["nvs.model.av_warp=true", "nvs.model.av_crop=0", "task=strawberry"],
+     "config nvs.model.av_warp=true: task=strawberry is a recording"),
+    (["nvs.model.av_warp=true"], "NVSConfig 'small': av_warp with av_crop=0.36"),
+]
+
+
+@pytest.mark.parametrize("overrides,message", AV_WARP, ids=[" ".join(o) for o, _ in AV_WARP])
+def test_the_reprojected_agent_view_is_refused_where_it_cannot_be_rendered_or_read(overrides, message):
+    from synih.pipeline import check_config
+
+    with pytest.raises(ValueError) as err:
+        check_config(_compose("views=av_synih", *overrides))
+    assert str(err.value).startswith(message), str(err.value)
 
 
 @pytest.mark.parametrize("overrides,message", ONPOLICY, ids=[" ".join(o) for o, _ in ONPOLICY])

@@ -594,6 +594,35 @@ def test_finer_agent_view_takes_the_agent_view_of_the_same_demonstrations_render
         FinerAgentView(buffer, load_buffer(two / "demos.hdf5"))
 
 
+def test_reprojected_agent_view_replays_the_demonstrations_into_the_in_hand_camera(demos, buffer, tmp_path):
+    """The training set of a synthesizer reading the reprojected agent view: AV_IMAGE is the agent
+    view at twice the size drawn in the in-hand camera (it agrees with the real in-hand image where
+    it covers it), the rest is the buffer's; warps of other demonstrations are refused."""
+    from synih.data.buffer import ReprojectedAgentView
+    from synih.data.rerender import render_warps
+
+    order = {split: buffer.demo_names(split) for split in buffer.splits}
+    assert order == {"train": ["demo_0", "demo_1"], "valid": ["demo_2"]}
+    done = render_warps(demos, tmp_path / "warps", order, size=16, source_size=2 * SIZE, workers=0, progress=False)
+    assert done["frames"] == sum(len(buffer.frames(s)) for s in buffer.splits)
+    view = ReprojectedAgentView(buffer, tmp_path / "warps")
+    for split in buffer.splits:
+        frames, base = view.frames(split), buffer.frames(split)
+        assert frames.get(keys.AV_IMAGE).shape[1:] == (3, 16, 16)
+        assert torch.equal(frames.get(keys.IH_IMAGE), base.get(keys.IH_IMAGE))
+    held = view.spaced_frames("valid", 8)
+    warp = held.get(keys.AV_IMAGE).float()
+    ih = torch.nn.functional.interpolate(held.get(keys.IH_IMAGE).float(), size=16, mode="area")
+    covered = (warp.sum(1, keepdim=True) > 0).expand_as(warp)
+    assert covered.float().mean() > 0.4
+    err, mirrored = ((warp - ih).abs()[covered].mean(), (warp - ih.flip(-2)).abs()[covered].mean())
+    assert err < 0.7 * mirrored, (err, mirrored)
+    swapped = {"train": ["demo_1", "demo_0"], "valid": ["demo_2"]}
+    render_warps(demos, tmp_path / "swapped", swapped, size=16, workers=0, progress=False)
+    with pytest.raises(ValueError, match="camera poses differ.*not this buffer's demonstrations"):
+        ReprojectedAgentView(buffer, tmp_path / "swapped")
+
+
 def test_extra_frames_join_training_only_and_must_match_the_buffer(buffer):
     """Frames from elsewhere (the states a policy drove to) are sampled with the demonstrations'
     training frames; held-out frames stay the demonstrations'; other image sizes are refused."""

@@ -1,6 +1,7 @@
 """RobosuiteEnv on real robosuite (EGL/llvmpipe): specs, camera poses, rendering, seeding, replay,
 parallel workers. Env instances are shared per module; images are 84 px or smaller."""
 
+import dataclasses
 import gc
 import os
 
@@ -93,7 +94,7 @@ def test_unknown_task_fails_with_one_line_listing_valid_names():
 
 @pytest.mark.parametrize(
     "kwargs", [dict(render_cameras=(IH,)), dict(render_cameras=(AV, "frontview")), dict(image_size=0),
-               dict(nvs_image_size=0), dict(nvs_image_size=64.0)]
+               dict(nvs_image_size=0), dict(nvs_image_size=64.0), dict(nvs_warp_size=-1)]
 )
 def test_bad_config_is_rejected(kwargs):
     with pytest.raises(ValueError, match="EnvConfig"):
@@ -262,6 +263,34 @@ def test_the_agent_view_is_rendered_again_at_the_synthesizers_size_where_asked(l
     assert same < 0.5 * mirrored, (same, mirrored)  # the same view, only finer
     assert keys.AV_IMAGE_NVS not in a.keys(True) and "nvs_image_size" not in lift_av.config.record()
     assert fine.config.record()["nvs_image_size"] == 128
+
+
+def test_the_agent_view_reprojected_into_the_in_hand_camera_matches_what_the_wrist_camera_sees():
+    """nvs_warp_size: the agent view lifted by its rendered depth and drawn in the in-hand camera
+    (AV_WARP, declared in the spec). Where it covers the frame it agrees with the real in-hand
+    image far better than the real image mirrored does, and the policy's images are unchanged."""
+    cfg = EnvConfig("Lift", render_cameras=(AV, IH), image_size=64, horizon=5, seed=0, nvs_image_size=128)
+    env = make_env(dataclasses.replace(cfg, nvs_warp_size=32))
+    plain = make_env(cfg)
+    try:
+        env.set_seed(3)
+        plain.set_seed(3)
+        td, ref = env.reset(), plain.reset()
+        assert env.observation_spec[keys.AV_WARP].shape == (3, 32, 32)
+        check_env_specs(env)
+        assert env.config.record()["nvs_warp_size"] == 32 and "nvs_warp_size" not in plain.config.record()
+    finally:
+        env.close()
+        plain.close()
+    warp = td[keys.AV_WARP]
+    assert warp.dtype == torch.uint8 and torch.equal(td[keys.AV_IMAGE], ref[keys.AV_IMAGE])
+    assert torch.equal(td[keys.AV_IMAGE_NVS], ref[keys.AV_IMAGE_NVS]) and keys.AV_WARP not in ref.keys(True)
+    ih = torch.nn.functional.interpolate(td[keys.IH_IMAGE][None].float(), size=32, mode="area")[0]
+    covered = warp.sum(0) > 0
+    assert covered.float().mean() > 0.5
+    err = (warp.float() - ih).abs().mean(0)[covered].mean()
+    mirrored = (warp.float() - ih.flip(-2)).abs().mean(0)[covered].mean()
+    assert err < 0.6 * mirrored, (err, mirrored)
 
 
 def test_truncated_at_horizon(lift_av):

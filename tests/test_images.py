@@ -1,4 +1,5 @@
-"""Image helpers: the grey squares that hide the gripper in agent views, the crop around it."""
+"""Image helpers: the grey squares that hide the gripper in agent views, the crop around it, the
+reprojection into another camera."""
 
 import math
 
@@ -6,7 +7,7 @@ import pytest
 import torch
 
 from synih.geometry import project_point
-from synih.images import crop_around_point, hide_squares
+from synih.images import crop_around_point, hide_squares, reproject
 
 
 def test_hide_squares_fills_exactly_the_square_around_each_centre_of_the_chosen_frames():
@@ -78,3 +79,43 @@ def test_crop_around_point_is_zero_outside_the_frame_and_behind_the_camera():
     assert crop[1, :, :, 0].min() > 150 and crop[1, :, :, -1].max() == 0
     with pytest.raises(ValueError, match="side_m=0"):
         crop_around_point(img, T, torch.full((2,), 0.8), 0.0, 8)
+
+
+def _coloured(h, w):
+    """uint8 [1, 3, h, w] whose pixel (y, x) reads (x, y, 7): each colour names its source pixel."""
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    return torch.stack([xs, ys, torch.full_like(xs, 7)])[None].to(torch.uint8)
+
+
+def test_reproject_is_the_identity_for_the_same_camera_and_shifts_by_the_pinhole_disparity():
+    """Same pose and field of view: every pixel lands on itself. The target camera moved 1 / f m to
+    the right in front of a wall 1 m away: the image moves one pixel to the left."""
+    img, fov = _coloured(16, 16), torch.full((1,), math.radians(60.0))
+    depth = torch.ones(1, 1, 16, 16)
+    assert torch.equal(reproject(img, depth, fov, torch.eye(4)[None], fov, 16), img)
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = math.tan(math.radians(30.0)) / 8  # 1 / f: a shift of exactly one pixel at 1 m
+    moved = reproject(img, depth, fov, T, fov, 16)
+    assert torch.equal(moved[..., :15], img[..., 1:]) and moved[..., 15].eq(0).all()  # nothing lands on the last column
+    half = reproject(img, depth, fov, torch.eye(4)[None], fov, 8)  # half the size: every other source pixel
+    assert torch.equal(half[0, 0, 0], torch.tensor([1, 3, 5, 7, 9, 11, 13, 15], dtype=torch.uint8))
+
+
+def test_reproject_keeps_the_nearest_point_and_drops_what_is_behind_the_camera():
+    """A camera 0.4 m to the right of one that sees a wall 1 m away whose right half stands at
+    0.5 m: the near half shifts by f * 0.4 / 0.5 = 5.5 px, the far half by 2.8 px, and where
+    both land (column 0) the near pixel wins."""
+    img, fov = _coloured(8, 8).repeat(2, 1, 1, 1), torch.full((2,), math.radians(60.0))
+    depth = torch.ones(2, 1, 8, 8)
+    depth[0, 0, :, 4:] = 0.5
+    T = torch.eye(4).repeat(2, 1, 1)
+    T[0, 0, 3] = 0.4
+    T[1, 2, 3] = 2.0  # 2 m forward: everything lies behind it
+    out = reproject(img, depth, fov, T, fov, 8)
+    f = 4 / math.tan(math.radians(30.0))
+    land = lambda col, d: math.floor(col + 0.5 - 4 - f * 0.4 / d + 4)  # noqa: E731  where source column col lands
+    assert land(6, 0.5) == land(3, 1.0) == 0 and land(7, 0.5) == 1
+    assert out[0, 0, 0, :2].tolist() == [6, 7] and out[0, 0, 0, 2:].eq(0).all()
+    assert out[1].eq(0).all()
+    with pytest.raises(ValueError, match="depth must be"):
+        reproject(img, depth[:, :, :4], fov, T, fov, 8)

@@ -489,6 +489,22 @@ def test_a_model_of_a_finer_agent_view_reads_only_that_size():
             NVSConfig(av_source_size=bad)
 
 
+def test_a_model_of_the_reprojected_agent_view_reads_images_at_its_own_size():
+    """av_warp: the condition image is the agent view already drawn in the in-hand camera at the
+    model's size; the agent view itself (another size) is refused in one line, and so is a crop."""
+    av, ih, T, fovy = _facing_batch(2)
+    model = _tiny(av_warp=True).eval()
+    size = model.config.image_size
+    warp = torch.nn.functional.interpolate(av.float(), size=(size, size), mode="area").to(torch.uint8)
+    with torch.no_grad():
+        assert model.sample(warp, T, fovy, generator=torch.Generator().manual_seed(0)).shape[-2:] == (size, size)
+        with pytest.raises(ValueError, match=rf"av_image is \({av.shape[-2]}, {av.shape[-1]}\).*av_warp"):
+            model.encode_condition(av, T, fovy)
+    model.training_loss(warp, ih, T, fovy, generator=torch.Generator().manual_seed(0)).backward()
+    with pytest.raises(ValueError, match="av_warp with av_crop=0.3"):
+        NVSConfig(av_warp=True, av_crop=0.3)
+
+
 def _shift(dx: float) -> torch.Tensor:
     T = torch.eye(4)
     T[0, 3] = dx

@@ -63,6 +63,8 @@ def test_the_full_agent_view_synthesizer_keeps_the_artifact_key_it_had_before_th
     assert spec("nvs.model.av_source_size=0") == spec("~nvs.model.av_source_size") == default  # the policy's view
     assert spec("nvs.model.av_source_size=128") != default
     assert spec("nvs.model.av_crop=0.36") == default and spec("nvs.model.av_crop=0.3") != default
+    assert spec("nvs.model.av_warp=false") == spec("~nvs.model.av_warp") == default
+    assert spec("nvs.model.av_warp=true", "nvs.model.av_crop=0") != full_frame
 
 
 @pytest.mark.slow
@@ -291,6 +293,12 @@ def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and
     assert "[nvs] reusing" in again and "rendered" not in again
     assert "trained" not in _train(data, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
     assert "[nvs] trained" in base
+    warp = ["nvs.model.av_source_size=64", "nvs.model.av_warp=true", "nvs.model.av_crop=0"]
+    out = _train(data, *warp, f"hydra.run.dir={tmp_path / 'warp'}")  # the env reprojects it at evaluation
+    assert "[nvs] reprojected" in out and "[nvs] trained small on lift" in out and "[policy] trained" not in out
+    res = json.loads((tmp_path / "warp" / "results.json").read_text())
+    assert res["nvs"]["model"]["av_warp"] is True and res["errors"] == [] and res["nvs"]["psnr"] > 0
+    assert (tmp_path / "data" / "lift" / "demos.warp16.from64px" / "train" / "meta.json").exists()
 
 
 @pytest.mark.slow

@@ -19,6 +19,9 @@ model:                   # NVSConfig overrides
   av_source_size: 0      # > 0: read the agent view rendered at this size (the env renders it twice; training
                          # re-renders the demonstrations from their states once), so the crop gets more pixels.
                          # Can, 128, 2000 steps: 17.01 dB held out against 17.17, direct success 0.12 vs 0.18
+  av_warp: false         # true: read the agent view reprojected into the in-hand camera by its depth (an RGB-D agent
+                         # camera; the env renders the depth, training replays the demonstrations once) instead of
+                         # the agent view; needs av_crop: 0
   pose_embedding: false  # true: the pose also enters every UNet block via the time embedding (+0.16 dB at 400 steps)
 train:                   # NVSTrainerConfig
   num_steps: 3000         # the time budget (profile) ends training first on a CPU

@@ -199,6 +199,11 @@ class DemoBuffer:
         """[E, 2] flat (start, end) of each episode in ``split``."""
         return episode_bounds(self.frames(split).get(schema.EPISODE).as_subclass(torch.Tensor))
 
+    def demo_names(self, split: str = "train") -> list[str]:
+        """The demonstrations of ``split`` in the order their frames are stored."""
+        episode = self.frames(split).get(schema.EPISODE).as_subclass(torch.Tensor)
+        return [schema.demo_name(int(episode[s])) for s, _ in self.episodes(split).tolist()]
+
     def stats(self) -> TensorDict:
         """TensorDict with sub-tensordicts "min", "max", "mean", "std" over the train split, each
         holding ``keys.ACTION`` and the proprio keys (float32, per dimension)."""
@@ -256,6 +261,34 @@ class FinerAgentView(DemoBuffer):
                                  "same demonstrations re-rendered")
             frames = base.select(*base.keys(True, True)).unlock_()
             frames.set(keys.AV_IMAGE, fine.get(keys.AV_IMAGE))
+            self._frames[split] = frames
+
+
+class ReprojectedAgentView(DemoBuffer):
+    """``buffer`` with its agent-view images replaced by their reprojection into the in-hand camera
+    (``warps``: the directory :func:`synih.data.rerender.render_warps` wrote for this buffer's
+    demonstrations). The training set of a synthesizer that reads the reprojected agent view
+    (``NVSConfig.av_warp``); the target stays the in-hand image. Checked on construction: the
+    same frames per split with the same T_AV->IH."""
+
+    def __init__(self, buffer: DemoBuffer, warps):
+        self.path, self.splits, self.stats_dict = buffer.path, buffer.splits, buffer.stats_dict
+        warps = Path(warps)
+        self._frames = {}
+        for split in self.splits:
+            base = buffer.frames(split)
+            if not (warps / split / "meta.json").exists():
+                raise ValueError(f"{warps}: no {split!r} split; expected the reprojected agent views of {buffer.path}")
+            warp = TensorDict.load_memmap(warps / split)
+            if warp.batch_size != base.batch_size:
+                raise ValueError(f"{warps}: split {split!r} has {warp.batch_size[0]} frames, {buffer.path} has "
+                                 f"{base.batch_size[0]}: not this buffer's demonstrations")
+            a, b = (t.get(keys.T_AV_IH).as_subclass(torch.Tensor) for t in (base, warp))
+            if not torch.allclose(a, b, atol=1e-4):
+                raise ValueError(f"{warps}: split {split!r}'s camera poses differ from {buffer.path}'s: not this "
+                                 "buffer's demonstrations")
+            frames = base.select(*base.keys(True, True)).unlock_()
+            frames.set(keys.AV_IMAGE, warp.get(keys.AV_WARP))
             self._frames[split] = frames
 
 

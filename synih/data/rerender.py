@@ -1,4 +1,5 @@
-"""Re-render a demonstration file from its ``states`` into our schema (images + camera poses).
+"""Re-render a demonstration file from its ``states`` into our schema (images + camera poses), or
+into the agent view reprojected into the in-hand camera (:func:`render_warps`).
 
 For robomimic files that carry ``states`` and ``model_file`` but no images (the public
 ``low_dim`` files) or for re-rendering our own files at another resolution. Like robomimic's
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from synih import keys
 from synih.data import schema
 from synih.data.collect import env_config_from_env_args
 from synih.data.hdf5 import DemoWriter, Episode, open_dataset
@@ -98,3 +100,61 @@ def rerender(src_path, dst_path, image_size: int = 84, workers: int = 2, *, comp
         pool.join()
     dt = time.perf_counter() - t0
     return {"demos": len(demos), "seconds": dt, "seconds_per_demo": dt / len(demos)}
+
+
+def _warp(name: str):
+    if "error" in _WORKER:
+        raise RuntimeError(f"rerender worker could not start: {_WORKER['error']}")
+    env, ep = _WORKER["env"], _WORKER["src"].episode(name, fields=schema.DEMO_FIELDS)
+    frames = torch.stack([env.reset_to_state(s, model_file=ep.model_file if t == 0 else None)
+                          for t, s in enumerate(ep.states)])
+    return name, frames.select(keys.AV_WARP, keys.T_AV_IH)
+
+
+def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, source_size: int | None = None,
+                 workers: int = 2, progress: bool = True) -> dict:
+    """Write ``out_dir``: per split of ``order`` ({split: demo names}), a memmap TensorDict [frames]
+    of every frame's ``keys.AV_WARP`` (the agent view at ``source_size``, default the file's image
+    size, reprojected into the in-hand camera at ``size``; uint8 [3, size, size]) and its
+    ``keys.T_AV_IH``, the demos' frames concatenated in the given order (a buffer's). Replayed from
+    the states in ``workers`` spawned processes (0: this one); written to a temporary directory and
+    renamed. Returns {"frames", "seconds"}."""
+    import dataclasses
+    import os
+    import shutil
+    import uuid
+
+    from tqdm.auto import tqdm
+
+    out = Path(out_dir)
+    with open_dataset(src_path, require_rendered=False) as src:
+        env_args = src.env_args
+        image_hw = src.image_hw
+    config = env_config_from_env_args(env_args, int(image_hw[0]) if image_hw else 84)
+    config = dataclasses.replace(config, render_cameras=(keys.AGENTVIEW,), nvs_warp_size=int(size),
+                                 nvs_image_size=int(source_size) if source_size else None)
+    names = [n for split in order.values() for n in split]
+    t0 = time.perf_counter()
+    if workers == 0:
+        _init(config, str(src_path))
+        pool = _Serial()
+    else:
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(config, str(src_path)))
+    done = {}
+    try:
+        for name, frames in tqdm(pool.imap(_warp, names), total=len(names), desc="reproject", unit="demo",
+                                 disable=not progress):
+            done[name] = frames
+    finally:
+        pool.terminate()
+        pool.join()
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        for split, split_names in order.items():
+            torch.cat([done[n] for n in split_names]).memmap_(tmp / split)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"frames": sum(len(f) for f in done.values()), "seconds": time.perf_counter() - t0}

@@ -17,6 +17,8 @@ Output keys (synih.keys), all batch-less:
     AV_IMAGE                       uint8 [3, H, W], upright (always)
     IH_IMAGE                       uint8 [3, H, W], upright (only if EYE_IN_HAND is rendered)
     AV_IMAGE_NVS                   uint8 [3, S, S], the agent view at S = nvs_image_size (only if set)
+    AV_WARP                        uint8 [3, W, W], the agent view (at nvs_image_size, else image_size) reprojected
+                                   into the in-hand camera by its depth, W = nvs_warp_size (only if set)
     EEF_POS, EEF_QUAT (xyzw), GRIPPER_QPOS   float32 [3], [4], [2]
     extrinsic_key(cam)             float32 [4, 4] camera-to-world, OpenCV axes, cam in CAMERAS
     intrinsic_key(cam)             float32 [3, 3] at image_size
@@ -42,6 +44,7 @@ from torchrl.envs import EnvBase
 from synih import keys
 from synih.envs import render
 from synih.geometry import relative_pose
+from synih.images import reproject
 
 render.configure_gl_backend()  # before robosuite is imported (it reads MUJOCO_GL on import)
 
@@ -66,6 +69,9 @@ class EnvConfig:
     ``nvs_image_size``: also render the agent view at this size under ``keys.AV_IMAGE_NVS``, for a
     synthesizer that reads a finer agent view than the policy (``NVSConfig.av_source_size``); a
     real camera's frame is far larger than the policy's input, so this costs no extra sensor.
+    ``nvs_warp_size``: also render the agent view's depth and write the agent view reprojected into
+    the in-hand camera at this size under ``keys.AV_WARP`` (``NVSConfig.av_warp``; an RGB-D agent
+    camera).
     """
 
     env_name: str = "Lift"
@@ -78,6 +84,7 @@ class EnvConfig:
     hard_reset: bool = False
     seed: int | None = 0
     nvs_image_size: int | None = None
+    nvs_warp_size: int | None = None
 
     def __post_init__(self):
         if self.env_name not in TASKS:
@@ -96,16 +103,19 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name}: expected a positive int, got {value!r}")
         if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
             raise ValueError(f"EnvConfig.seed: expected a non-negative int or None, got {self.seed!r}")
-        size = self.nvs_image_size
-        if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size <= 0):
-            raise ValueError(f"EnvConfig.nvs_image_size: expected a positive int or None, got {size!r}")
+        for name in ("nvs_image_size", "nvs_warp_size"):
+            size = getattr(self, name)
+            if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size <= 0):
+                raise ValueError(f"EnvConfig.{name}: expected a positive int or None, got {size!r}")
 
     def record(self) -> dict:
-        """The config as a plain dict, without ``nvs_image_size`` where unset (records written
-        before it existed, e.g. cached evaluations and demonstration files, stay as they were)."""
+        """The config as a plain dict, without ``nvs_image_size`` / ``nvs_warp_size`` where unset
+        (records written before they existed, e.g. cached evaluations and demonstration files, stay
+        as they were)."""
         out = dataclasses.asdict(self)
-        if out["nvs_image_size"] is None:
-            del out["nvs_image_size"]
+        for name in ("nvs_image_size", "nvs_warp_size"):
+            if out[name] is None:
+                del out[name]
         return out
 
     def robosuite_kwargs(self) -> dict:
@@ -187,6 +197,9 @@ class RobosuiteEnv(EnvBase):
         if self.config.nvs_image_size:
             s = self.config.nvs_image_size
             obs[keys.AV_IMAGE_NVS] = Unbounded(**{**image, "shape": (3, s, s)})
+        if self.config.nvs_warp_size:
+            s = self.config.nvs_warp_size
+            obs[keys.AV_WARP] = Unbounded(**{**image, "shape": (3, s, s)})
         obs[keys.EEF_POS] = Unbounded(shape=(3,), dtype=torch.float32, device=self.device)
         obs[keys.EEF_QUAT] = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
         gripper_dim = np.asarray(rs_obs["robot0_gripper_qpos"]).shape
@@ -215,6 +228,14 @@ class RobosuiteEnv(EnvBase):
         img = self.robosuite_env.sim.render(camera_name=camera, width=size, height=size)
         return torch.from_numpy(np.ascontiguousarray(img[::-1])).permute(2, 0, 1).contiguous()
 
+    def _render_rgbd(self, camera: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """uint8 [3, S, S] and its depth float32 [1, S, S] in metres along the camera's axis, upright."""
+        sim = self.robosuite_env.sim
+        img, depth = sim.render(camera_name=camera, width=size, height=size, depth=True)
+        depth = camera_utils.get_real_depth_map(sim, np.ascontiguousarray(depth[::-1]))
+        rgb = torch.from_numpy(np.ascontiguousarray(img[::-1])).permute(2, 0, 1).contiguous()
+        return rgb, torch.from_numpy(np.asarray(depth, dtype=np.float32)).reshape(1, size, size)
+
     def camera_poses(self) -> dict[str, np.ndarray]:
         """Camera-to-world [4, 4] float64 (OpenCV axes) of every camera in keys.CAMERAS, now."""
         sim = self.robosuite_env.sim
@@ -230,8 +251,13 @@ class RobosuiteEnv(EnvBase):
         out[keys.AV_IMAGE] = self._render(keys.AGENTVIEW)
         if self.render_ih:
             out[keys.IH_IMAGE] = self._render(keys.EYE_IN_HAND)
-        if self.config.nvs_image_size:
-            out[keys.AV_IMAGE_NVS] = self._render(keys.AGENTVIEW, self.config.nvs_image_size)
+        cfg = self.config
+        if cfg.nvs_warp_size:  # one RGB-D render serves the finer agent view too
+            rgb, depth = self._render_rgbd(keys.AGENTVIEW, cfg.nvs_image_size or cfg.image_size)
+            if cfg.nvs_image_size:
+                out[keys.AV_IMAGE_NVS] = rgb
+        elif cfg.nvs_image_size:
+            out[keys.AV_IMAGE_NVS] = self._render(keys.AGENTVIEW, cfg.nvs_image_size)
         out[keys.EEF_POS] = _float32(rs_obs["robot0_eef_pos"])
         out[keys.EEF_QUAT] = _float32(rs_obs["robot0_eef_quat"])
         out[keys.GRIPPER_QPOS] = _float32(rs_obs["robot0_gripper_qpos"])
@@ -241,6 +267,9 @@ class RobosuiteEnv(EnvBase):
             out[keys.intrinsic_key(cam)] = self._intrinsics[cam].clone()
             out[keys.fovy_key(cam)] = self._fovy[cam].clone()
         out[keys.T_AV_IH] = _float32(relative_pose(poses[keys.AGENTVIEW], poses[keys.EYE_IN_HAND]))
+        if cfg.nvs_warp_size:
+            out[keys.AV_WARP] = reproject(rgb[None], depth[None], self._fovy[keys.AGENTVIEW], out[keys.T_AV_IH][None],
+                                          self._fovy[keys.EYE_IN_HAND], cfg.nvs_warp_size)[0]
         return out
 
     # ---------------------------------------------------------------- EnvBase API

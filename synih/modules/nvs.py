@@ -20,6 +20,10 @@ the model's. The full frame at the model's resolution shows a small object as a 
 crop shows whether it is on the table, under the fingers or held, wherever the arm is.
 ``av_source_size`` > 0: the model reads the agent view rendered at that size, finer than the
 policy's input (a real camera's frame is far larger than 64 px), so the crop has more pixels.
+``av_warp``: the condition image is not the agent view but the agent view reprojected into the
+in-hand camera by the agent view's depth (``keys.AV_WARP``, :func:`synih.images.reproject`, an
+RGB-D agent camera): the geometry places what the agent view sees, and the UNet fills in what it
+cannot see (the fingers, the holes between magnified pixels, what the arm occludes).
 
 Tensor conventions at the boundary (``NVSModel.training_loss`` / ``sample`` / ``NVSModule``):
 images uint8 [B, 3, H, W] at camera resolution (resized to the model's resolution inside),
@@ -99,6 +103,7 @@ class NVSConfig:
     pose_map: Literal["none", "plucker"] = "none"  # "plucker": the target camera's per-pixel rays as 6 input channels
     av_crop: float = 0.0  # > 0: the agent view cropped around the gripper (this side, metres) as more input channels
     av_source_size: int = 0  # > 0: reads the agent view rendered at this size (keys.AV_IMAGE_NVS), not the policy's
+    av_warp: bool = False  # reads the agent view reprojected into the in-hand camera at image_size (keys.AV_WARP)
     # what the model learns and from which inputs
     objective: Literal["diffusion", "regression"] = "diffusion"
     regression_loss: Literal["l1", "mse"] = "l1"
@@ -149,6 +154,11 @@ class NVSConfig:
             bad(f"av_crop={self.av_crop!r}, expected the crop's side in metres in [0, 2] (0: no crop)")
         if not isinstance(self.av_source_size, int) or isinstance(self.av_source_size, bool) or self.av_source_size < 0:
             bad(f"av_source_size={self.av_source_size!r}, expected the agent view's size in pixels (0: the policy's)")
+        if not isinstance(self.av_warp, bool):
+            bad(f"av_warp={self.av_warp!r}, expected true or false")
+        if self.av_warp and self.av_crop:
+            bad(f"av_warp with av_crop={self.av_crop}: the reprojected view is already the gripper's surroundings, "
+                "and a crop needs the agent view itself; set av_crop: 0")
         if self.prediction_type not in PREDICTION_TYPES:
             bad(f"prediction_type={self.prediction_type!r}, expected one of {PREDICTION_TYPES}")
         if self.zero_terminal_snr and self.prediction_type == "epsilon":
@@ -394,10 +404,12 @@ class NVSModel(nn.Module):
         drop_concat: torch.Tensor | None = None,
     ) -> Condition:
         """Token [B, 1, D] and c_concat [B, C, h, w]; ``drop_*`` [B] bool zero them per sample."""
-        want = self.config.av_source_size
+        want, where = self.config.av_source_size, "av_source_size; keys.AV_IMAGE_NVS at evaluation"
+        if self.config.av_warp:
+            want, where = self.config.image_size, "av_warp: the agent view reprojected at image_size, keys.AV_WARP"
         if want and tuple(av_image.shape[-2:]) != (want, want):
             raise ValueError(f"NVSModel {self.config.name!r}: av_image is {tuple(av_image.shape[-2:])}, but the model reads "
-                             f"agent views rendered at {want}x{want} (av_source_size; keys.AV_IMAGE_NVS at evaluation)")
+                             f"agent views rendered at {want}x{want} ({where})")
         x = self._to_model_images(av_image, "av_image")
         fovy = _check_pose(T_av_ih, fovy, x.shape[0])
         if self.config.condition == "pose_only":

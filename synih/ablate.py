@@ -9,6 +9,8 @@ crop, backbone, pretrained_vs_finetuned)::
     title: what the sweep asks
     views: [av, av_gtih, av_synih]    # every variant runs under each of these view configs
     variants: {NAME: [overrides]}     # what differs between the arms
+    common: [overrides]               # optional: what every variant (and the base) starts with, e.g. the
+                                      #   synthesizer the sweep was measured with where it is not the default
     base: [overrides]                 # optional: a synthesizer trained first (train.py stage=nvs);
                                       #   its model directory replaces <base> in the variants
     plot: bars | line                 # line: success vs eval.pose_noise (calibration)
@@ -174,17 +176,20 @@ def load_ablation(name: str, directory: Path | None = None) -> Ablation:
     if not path.is_file():
         raise FileNotFoundError(f"ablation {name!r}: no {path} (available: {', '.join(available())})")
     raw = OmegaConf.to_container(OmegaConf.load(path))
-    allowed = {"title", "views", "variants", "base", "plot", "grid"}
+    allowed = {"title", "views", "variants", "common", "base", "plot", "grid"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {unknown}; valid keys: {sorted(allowed)}")
     variants = raw.get("variants") or {}
     if not isinstance(variants, dict):
         raise ValueError(f"{path}: variants must map a name to a list of overrides")
+    common = raw.get("common") or []
+    if not isinstance(common, list):
+        raise ValueError(f"{path}: common must be a list of overrides, got {common!r}")
     return Ablation(
         name=name, title=str(raw.get("title", name)), views=tuple(raw.get("views") or ()),
-        variants={str(k): tuple(v or ()) for k, v in variants.items()},
-        base=None if raw.get("base") is None else tuple(raw["base"]), plot=str(raw.get("plot", "bars")),
+        variants={str(k): tuple(common) + tuple(v or ()) for k, v in variants.items()},
+        base=None if raw.get("base") is None else tuple(common) + tuple(raw["base"]), plot=str(raw.get("plot", "bars")),
         grid=tuple(raw.get("grid") or ()),
     )  # fmt: skip
 
@@ -339,7 +344,7 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.images import image_grid, write_png
-    from synih.pipeline import av_source_size, av_warp, demos_path, nvs_buffer, resolve_device, stage_nvs
+    from synih.pipeline import demos_path, nvs_buffer, resolve_device, stage_nvs
     from synih.transforms import SynthesisFactory
 
     synthesized = set(synthesized_views(ablation.views))
@@ -352,12 +357,15 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
             columns += [frames.get(keys.AV_IMAGE), frames.get(keys.IH_IMAGE)]
             inputs = frames.select(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
         sampler = OmegaConf.to_container(cfg.nvs.sampler, resolve=True) if cfg.nvs.get("sampler") else {}
-        synthesis = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device),
-                                     out_hw=tuple(inputs.get(keys.AV_IMAGE).shape[-2:]))()
+        factory = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device),
+                                   out_hw=tuple(inputs.get(keys.AV_IMAGE).shape[-2:]))
+        factory()
+        synthesis = factory.transforms[-1]  # the synthesis itself (a reprojecting model's comes after ReprojectAgentView)
+        model = synthesis.module.model.config
         own = inputs.clone()
-        if av_warp(cfg):  # this synthesizer reads the agent view reprojected into the in-hand camera
+        if model.av_warp:  # this synthesizer reads the agent view reprojected into the in-hand camera
             own.set(keys.AV_WARP, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
-        elif av_source_size(cfg):  # this synthesizer reads the agent view rendered finer
+        elif model.av_source_size:  # this synthesizer reads the agent view rendered finer
             own.set(keys.AV_IMAGE_NVS, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
         columns.append(synthesis.module(own).get(keys.IH_IMAGE).cpu())
     return write_png(path, image_grid(columns))

@@ -19,9 +19,11 @@ IH_IMAGE_GT = ("pixels_gt", EYE_IN_HAND)
 # The agent view rendered a second time at the synthesizer's own input size
 # (EnvConfig.nvs_image_size = NVSConfig.av_source_size): never a policy input.
 AV_IMAGE_NVS = ("pixels_nvs", AGENTVIEW)
-# The agent view reprojected into the in-hand camera by its depth (synih.images.reproject), uint8
-# [3, S, S] at S = EnvConfig.nvs_warp_size = the synthesizer's size (NVSConfig.av_warp): the
-# synthesizer's input, never a policy input.
+# The agent view's depth, float32 [1, S, S] metres along its optical axis, at the size of the agent
+# view the synthesizer reads (EnvConfig.nvs_depth), and that view reprojected into the in-hand
+# camera by it (synih.transforms.ReprojectAgentView), uint8 [3, s, s] at the synthesizer's size
+# (NVSConfig.av_warp): the synthesizer's inputs, never a policy input.
+AV_DEPTH = ("depth", AGENTVIEW)
 AV_WARP = ("pixels_warp", AGENTVIEW)
 
 # Proprioception (float32): eef position [3], eef quaternion xyzw [4], gripper qpos [2].

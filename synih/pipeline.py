@@ -164,12 +164,12 @@ def nvs_model_size(cfg: DictConfig) -> int:
 
 def nvs_env_settings(cfg: DictConfig) -> dict:
     """The ``EnvConfig`` fields the synthesizer's extra inputs need: the finer agent view
-    (``nvs_image_size``) and the reprojected one (``nvs_warp_size``, at the model's size)."""
+    (``nvs_image_size``) and, to reproject it, its depth (``nvs_depth``)."""
     out = {}
     if av_source_size(cfg):
         out["nvs_image_size"] = av_source_size(cfg)
     if av_warp(cfg):
-        out["nvs_warp_size"] = nvs_model_size(cfg)
+        out["nvs_depth"] = True
     return out
 
 
@@ -1108,7 +1108,8 @@ def check_av_warp(cfg: DictConfig) -> None:
         return
     why = None
     if cfg.task.get("env_name") is None:
-        why = f"task={cfg.task.name} is a recording; the agent view's depth is rendered by the simulator"
+        why = (f"task={cfg.task.name} is a recording, and the agent view's depth is rendered by the simulator; read "
+               "the agent view itself: nvs.model.av_warp=false nvs.model.av_source_size=0")
     elif float(cfg.nvs.train.get("hide_gripper_prob") or 0.0) > 0:
         why = "nvs.train.hide_gripper_prob > 0 hides the gripper in the agent view, which this synthesizer never reads"
     if why:

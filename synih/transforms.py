@@ -8,8 +8,9 @@ executor, so it runs once per policy query on the stacked observation window ([*
 obs_horizon, ...]); the frames of all envs and window slots go through the model as one batch
 (no_grad), and a frame whose inputs equal one of the previous call's is reused, not synthesized
 again (a window that overlaps the last query's, or the reset's repeated padding frames).
-``PerturbPose`` (the calibration ablation) perturbs T_AV->IH by a fixed-size SE(3) error
-per episode before the synthesis transform reads it. ``SynthesisFactory`` and
+``ReprojectAgentView`` draws the agent view in the in-hand camera by its depth for a synthesizer
+that reads that (``NVSConfig.av_warp``). ``PerturbPose`` (the calibration ablation) perturbs
+T_AV->IH by a fixed-size SE(3) error per episode before those transforms read it. ``SynthesisFactory`` and
 ``PoseNoiseFactory`` build them from plain arguments (picklable, for evaluation's workers).
 """
 
@@ -26,6 +27,7 @@ from torchrl.envs.transforms import Compose, ModuleTransform, Transform
 
 from synih import keys
 from synih.geometry import make_se3
+from synih.images import reproject
 from synih.modules.nvs import NVSModule, frame_signatures, load_nvs
 
 
@@ -100,6 +102,47 @@ class SynthesizeInHand(ModuleTransform):
     def ms_per_frame(self) -> float:
         """Mean synthesis latency so far (model + transfers + reuse lookups), per synthesized frame."""
         return 1000.0 * self.seconds / max(self.frames, 1)
+
+
+class ReprojectAgentView(Transform):
+    """Write the agent view reprojected into the in-hand camera (:func:`synih.images.reproject`)
+    under keys.AV_WARP, uint8 [*B, 3, size, size], on step and reset.
+
+    Reads the agent view ``av_key`` uint8 [*B, 3, S, S] (keys.AV_IMAGE, or keys.AV_IMAGE_NVS for a
+    finer one), its depth keys.AV_DEPTH float [*B, 1, S, S] (metres), keys.T_AV_IH [*B, 4, 4] and
+    both cameras' fovy [*B, 1]. It reads the pose the synthesizer reads, so a calibration error
+    applied before it (``PerturbPose``) moves the drawn scene as a wrong hand-eye calibration would.
+    """
+
+    def __init__(self, size: int, av_key=keys.AV_IMAGE):
+        if not isinstance(size, int) or isinstance(size, bool) or size < 1:
+            raise ValueError(f"ReprojectAgentView: size={size!r}, expected a positive int (the synthesizer's size)")
+        in_keys = [av_key, keys.AV_DEPTH, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW), keys.fovy_key(keys.EYE_IN_HAND)]
+        super().__init__(in_keys=in_keys, out_keys=[keys.AV_WARP])
+        self.size = size
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        av, depth, pose, fov_av, fov_ih = (next_tensordict.get(k) for k in self.in_keys)
+        lead = av.shape[:-3]
+        warp = reproject(av.reshape(-1, *av.shape[-3:]), depth.reshape(-1, *depth.shape[-3:]),
+                         fov_av.reshape(-1), pose.reshape(-1, 4, 4), fov_ih.reshape(-1), self.size)
+        next_tensordict.set(keys.AV_WARP, warp.reshape(*lead, *warp.shape[-3:]))
+        return next_tensordict
+
+    forward = _call  # on frames outside an env too (a demonstration replay)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        missing = [k for k in self.in_keys if k not in observation_spec.keys(True, True)]
+        if missing:
+            raise KeyError(f"ReprojectAgentView: the env's observation spec has no {missing[0]} (render the agent "
+                           "view's depth: EnvConfig.nvs_depth)")
+        av = observation_spec[self.in_keys[0]]
+        observation_spec[keys.AV_WARP] = Bounded(low=0, high=255, shape=(*av.shape[:-3], 3, self.size, self.size),
+                                                 dtype=torch.uint8, device=av.device)
+        return observation_spec
 
 
 class PerturbPose(Transform):
@@ -191,8 +234,9 @@ class SynthesisFactory:
     """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
     where the batched env's observations arrive); keeps the time spent per synthesized frame.
     ``out_hw``: the policy's image size (default: the agent view's). A model with
-    ``av_source_size`` reads ``keys.AV_IMAGE_NVS`` (``EnvConfig.nvs_image_size``), one with
-    ``av_warp`` ``keys.AV_WARP`` (``EnvConfig.nvs_warp_size``)."""
+    ``av_source_size`` reads ``keys.AV_IMAGE_NVS`` (``EnvConfig.nvs_image_size``); one with
+    ``av_warp`` gets ``Compose(ReprojectAgentView, SynthesizeInHand)`` and needs the agent view's
+    depth (``EnvConfig.nvs_depth``). ``transforms`` holds the synthesis transforms built."""
 
     def __init__(self, nvs_dir: str, sampler: dict, device: str, out_hw: tuple[int, int] | None = None):
         self.nvs_dir, self.sampler, self.device = nvs_dir, sampler, device
@@ -204,12 +248,15 @@ class SynthesisFactory:
         if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
             raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
                              "factory from the student's directory (python train.py stage=distill)")
-        # a model trained on a finer agent view, or on its reprojection, reads the env's extra render
-        av = keys.AV_WARP if model.config.av_warp else keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
+        # a model trained on a finer agent view reads the env's second render of it
+        av = keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
         module = NVSModule(model, **synthesis_kwargs(self.sampler), out_hw=self.out_hw,
-                           in_keys=(av, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)))
+                           in_keys=(keys.AV_WARP if model.config.av_warp else av, keys.T_AV_IH,
+                                    keys.fovy_key(keys.AGENTVIEW)))
         transform = SynthesizeInHand(module, device=self.device)
         self.transforms.append(transform)
+        if model.config.av_warp:
+            return Compose(ReprojectAgentView(model.config.image_size, av), transform)
         return transform
 
     def ms_per_frame(self) -> float:

@@ -190,7 +190,8 @@ def test_every_sweep_job_composes_a_valid_config(name, tmp_path):
 def test_dry_run_lists_the_jobs_and_bad_requests_fail_clearly(capsys):
     main(["pretrained_vs_finetuned", "profile=smoke", "--dry-run"])
     out = capsys.readouterr().out
-    assert "profile=smoke 'nvs.pretrain.tasks=[can,square,stack,coffee,mug_cleanup]' ++nvs.frozen=true stage=nvs" in out
+    assert ("profile=smoke nvs.model.av_warp=false nvs.model.av_source_size=0 nvs.model.av_crop=0 "
+            "'nvs.pretrain.tasks=[can,square,stack,coffee,mug_cleanup]' ++nvs.frozen=true stage=nvs") in out
     assert out.count("hydra.run.dir=") == 4
     main(["calibration", "--dry-run", "--only", "exact,rot5deg"])
     assert capsys.readouterr().out.count("hydra.run.dir=") == 2

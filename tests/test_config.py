@@ -96,19 +96,19 @@ ONPOLICY = [
     (["nvs.onpolicy.rounds=1", "views=av_gtih"], "config nvs.onpolicy.rounds=1: views=av_gtih does not act on a synthesized"),
     (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_source_size=128"],
      "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0 or av_warp"),
-    (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_warp=true", "nvs.model.av_crop=0"],
-     "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0 or av_warp"),
-    (["nvs.onpolicy.rounds=1", "views=av_synih", "policy.train.synth_ih_prob=0.5"],
+    (["nvs.onpolicy.rounds=1", "views=av_synih"], "config nvs.onpolicy.rounds=1: nvs.model.av_source_size > 0 or av_warp"),
+    (["nvs.onpolicy.rounds=1", "views=av_synih", "nvs.model.av_warp=false", "nvs.model.av_source_size=0",
+      "policy.train.synth_ih_prob=0.5"],
      "config nvs.onpolicy.rounds=1: policy.train.synth_ih_prob > 0"),
 ]
 
 
 AV_WARP = [
-    (["nvs.model.av_warp=true", "nvs.model.av_crop=0", "nvs.train.hide_gripper_prob=0.5"],
+    (["nvs.train.hide_gripper_prob=0.5"],
      "config nvs.model.av_warp=true: nvs.train.hide_gripper_prob > 0"),
-    (["nvs.model.av_warp=true", "nvs.model.av_crop=0", "task=strawberry"],
+    (["task=strawberry"],
      "config nvs.model.av_warp=true: task=strawberry is a recording"),
-    (["nvs.model.av_warp=true"], "NVSConfig 'small': av_warp with av_crop=0.36"),
+    (["nvs.model.av_crop=0.36"], "NVSConfig 'small': av_warp with av_crop=0.36"),
 ]
 
 
@@ -128,7 +128,7 @@ def test_onpolicy_rounds_are_refused_where_they_cannot_run(overrides, message):
     with pytest.raises(ValueError) as err:
         check_config(_compose("stage=nvs", *overrides))
     assert str(err.value).startswith(message), str(err.value)
-    check_config(_compose("views=av_synih", "nvs.onpolicy.rounds=2"))  # where they can
+    check_config(_compose("views=av_synih", "nvs.model.av_warp=false", "nvs.model.av_source_size=0", "nvs.onpolicy.rounds=2"))  # where they can
 
 
 def test_check_config_accepts_every_default_and_profile():

@@ -94,7 +94,7 @@ def test_unknown_task_fails_with_one_line_listing_valid_names():
 
 @pytest.mark.parametrize(
     "kwargs", [dict(render_cameras=(IH,)), dict(render_cameras=(AV, "frontview")), dict(image_size=0),
-               dict(nvs_image_size=0), dict(nvs_image_size=64.0), dict(nvs_warp_size=-1)]
+               dict(nvs_image_size=0), dict(nvs_image_size=64.0), dict(nvs_depth=1)]
 )
 def test_bad_config_is_rejected(kwargs):
     with pytest.raises(ValueError, match="EnvConfig"):
@@ -265,32 +265,41 @@ def test_the_agent_view_is_rendered_again_at_the_synthesizers_size_where_asked(l
     assert fine.config.record()["nvs_image_size"] == 128
 
 
-def test_the_agent_view_reprojected_into_the_in_hand_camera_matches_what_the_wrist_camera_sees():
-    """nvs_warp_size: the agent view lifted by its rendered depth and drawn in the in-hand camera
-    (AV_WARP, declared in the spec). Where it covers the frame it agrees with the real in-hand
-    image far better than the real image mirrored does, and the policy's images are unchanged."""
+def test_the_agent_view_reprojected_by_its_depth_matches_what_the_wrist_camera_sees():
+    """nvs_depth: the depth of the synthesizer's agent view (AV_DEPTH, metres, declared in the
+    spec). ReprojectAgentView draws that view in the in-hand camera by it (AV_WARP, declared by the
+    transform): where it covers the frame it agrees with the real in-hand image far better than
+    the real image mirrored does, and the policy's images are unchanged."""
+    from torchrl.envs import TransformedEnv
+
+    from synih.transforms import ReprojectAgentView
+
     cfg = EnvConfig("Lift", render_cameras=(AV, IH), image_size=64, horizon=5, seed=0, nvs_image_size=128)
-    env = make_env(dataclasses.replace(cfg, nvs_warp_size=32))
+    env = TransformedEnv(make_env(dataclasses.replace(cfg, nvs_depth=True)), ReprojectAgentView(32, keys.AV_IMAGE_NVS))
     plain = make_env(cfg)
     try:
         env.set_seed(3)
         plain.set_seed(3)
         td, ref = env.reset(), plain.reset()
+        assert env.observation_spec[keys.AV_DEPTH].shape == (1, 128, 128)
         assert env.observation_spec[keys.AV_WARP].shape == (3, 32, 32)
         check_env_specs(env)
-        assert env.config.record()["nvs_warp_size"] == 32 and "nvs_warp_size" not in plain.config.record()
+        assert env.base_env.config.record()["nvs_depth"] is True and "nvs_depth" not in plain.config.record()
     finally:
         env.close()
         plain.close()
+    depth = td[keys.AV_DEPTH]
+    assert depth.dtype == torch.float32 and 0.5 < float(depth.min()) < float(depth.max()) < 10.0  # metres: table, wall
+    assert torch.equal(td[keys.AV_IMAGE], ref[keys.AV_IMAGE]) and torch.equal(td[keys.AV_IMAGE_NVS], ref[keys.AV_IMAGE_NVS])
     warp = td[keys.AV_WARP]
-    assert warp.dtype == torch.uint8 and torch.equal(td[keys.AV_IMAGE], ref[keys.AV_IMAGE])
-    assert torch.equal(td[keys.AV_IMAGE_NVS], ref[keys.AV_IMAGE_NVS]) and keys.AV_WARP not in ref.keys(True)
     ih = torch.nn.functional.interpolate(td[keys.IH_IMAGE][None].float(), size=32, mode="area")[0]
     covered = warp.sum(0) > 0
-    assert covered.float().mean() > 0.5
+    assert warp.dtype == torch.uint8 and covered.float().mean() > 0.5
     err = (warp.float() - ih).abs().mean(0)[covered].mean()
     mirrored = (warp.float() - ih.flip(-2)).abs().mean(0)[covered].mean()
     assert err < 0.6 * mirrored, (err, mirrored)
+    with pytest.raises(KeyError, match="no .*depth.*EnvConfig.nvs_depth"):
+        TransformedEnv(make_env(cfg), ReprojectAgentView(32, keys.AV_IMAGE_NVS)).observation_spec
 
 
 def test_truncated_at_horizon(lift_av):

@@ -10,6 +10,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# nvs=small reading the agent view itself (and its crop) instead of its reprojection: what a prior,
+# on-policy rounds and a finer agent view train on
+AGENT_VIEW = ("nvs.model.av_warp=false", "nvs.model.av_source_size=0", "nvs.model.av_crop=0.36")
 
 
 def _train(*overrides, cwd=ROOT, stderr=False):
@@ -46,9 +49,11 @@ def test_demonstrations_are_extended_to_the_configured_number_and_a_larger_file_
         ensure_demos(cfg(1))
 
 
-def test_the_full_agent_view_synthesizer_keeps_the_artifact_key_it_had_before_the_crop():
-    """nvs=small reads the gripper crop by default; nvs.model.av_crop=0 (the full agent view
-    alone) hashes as a config without the key does, so its models are reused, not retrained."""
+def test_the_synthesizers_of_the_agent_view_keep_the_artifact_keys_they_had_before_the_reprojection():
+    """nvs=small reads the agent view reprojected into the wrist camera by default; the agent view
+    with its gripper crop (av_warp false, av_source_size 0, av_crop 0.36, the default before) and
+    the full agent view alone (av_crop 0) hash as configs without those keys do, so their models
+    are reused, not retrained."""
     from hydra import compose, initialize_config_dir
 
     from synih.artifacts import config_hash
@@ -58,13 +63,13 @@ def test_the_full_agent_view_synthesizer_keeps_the_artifact_key_it_had_before_th
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
             return config_hash(nvs_spec(compose("config", overrides=list(overrides)), {"demos": "fp"}))
 
-    default, full_frame, absent = spec(), spec("nvs.model.av_crop=0"), spec("~nvs.model.av_crop")
-    assert full_frame == absent and default != full_frame
-    assert spec("nvs.model.av_source_size=0") == spec("~nvs.model.av_source_size") == default  # the policy's view
-    assert spec("nvs.model.av_source_size=128") != default
-    assert spec("nvs.model.av_crop=0.36") == default and spec("nvs.model.av_crop=0.3") != default
-    assert spec("nvs.model.av_warp=false") == spec("~nvs.model.av_warp") == default
-    assert spec("nvs.model.av_warp=true", "nvs.model.av_crop=0") != full_frame
+    view = ("nvs.model.av_warp=false", "nvs.model.av_source_size=0")
+    default, crop, full_frame = spec(), spec(*view, "nvs.model.av_crop=0.36"), spec(*view, "nvs.model.av_crop=0")
+    assert len({default, crop, full_frame}) == 3
+    assert full_frame == spec("~nvs.model.av_warp", "~nvs.model.av_source_size", "~nvs.model.av_crop")
+    assert crop == spec("~nvs.model.av_warp", "~nvs.model.av_source_size", "nvs.model.av_crop=0.36")
+    assert spec(*view[:1], "nvs.model.av_crop=0.36", "nvs.model.av_source_size=128") not in (crop, default)
+    assert spec("~nvs.model.av_crop") == default and spec("nvs.model.av_source_size=64") != default
 
 
 @pytest.mark.slow
@@ -84,7 +89,7 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     assert all(v in (0, 1) for r in res["success"] for v in r)
     assert 0.0 <= res["success_rate_mean"] <= 1.0 and res["success_rate_std"] >= 0.0
     assert {"psnr", "ssim", "ms_per_frame"} <= set(res["nvs"]) and res["nvs"]["ms_per_frame"] > 0
-    assert res["nvs"]["model"]["av_crop"] > 0  # the default synthesizer also reads the gripper crop
+    assert res["nvs"]["model"]["av_warp"] is True  # the default synthesizer reads the reprojected agent view
     assert (tmp_path / "data" / "artifacts" / "nvs" / res["nvs"]["artifact"] / "nvs").is_dir()
     two = res["protocols"]["two_stage"]
     assert two["recoveries"] == sum(a == 0 and d == 1 for ra, rd in zip(two["av_only"]["success"], res["success"])
@@ -230,7 +235,7 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
 
     data = f"data.root={tmp_path / 'data'}"
     assert "[collect] 3 demos" in _train(data, "stage=collect", "task=can", f"hydra.run.dir={tmp_path / 'can'}")
-    prior = ["stage=nvs", "nvs.pretrain.tasks=[can]", "nvs.pretrain.num_steps=10"]
+    prior = ["stage=nvs", "nvs.pretrain.tasks=[can]", "nvs.pretrain.num_steps=10", *AGENT_VIEW]
     lora = _train(data, *prior, "nvs.train.finetune=lora", "nvs.train.lora_rank=4", "nvs.train.lora_alpha=8",
                   f"hydra.run.dir={tmp_path / 'lora'}")
     assert "[nvs] trained the small prior on can" in lora and "[nvs] trained small on lift" in lora
@@ -276,8 +281,8 @@ def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and
     policies are the paper's own (shared, not retrained) and the synthesized image the policy's
     size; 0 keeps the default synthesizer's key."""
     data = f"data.root={tmp_path / 'data'}"
-    base = _train(data, f"hydra.run.dir={tmp_path / 'base'}")
-    out = _train(data, "nvs.model.av_source_size=64", f"hydra.run.dir={tmp_path / 'fine'}")
+    base = _train(data, *AGENT_VIEW, f"hydra.run.dir={tmp_path / 'base'}")
+    out = _train(data, *AGENT_VIEW, "nvs.model.av_source_size=64", f"hydra.run.dir={tmp_path / 'fine'}")
     assert "[nvs] rendered 3 demonstrations at 64 px" in out and "[nvs] trained small on lift" in out
     assert "[policy] trained" not in out and out.count("[policy] reusing") == 2
     res = json.loads((tmp_path / "fine" / "results.json").read_text())
@@ -289,12 +294,12 @@ def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and
 
     with open_dataset(rendered) as r:
         assert r.episode(r.demos[0]).obs["obs/agentview_image"].shape[1:] == (64, 64, 3)
-    again = _train(data, "nvs.model.av_source_size=64", "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
+    again = _train(data, *AGENT_VIEW, "nvs.model.av_source_size=64", "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
     assert "[nvs] reusing" in again and "rendered" not in again
-    assert "trained" not in _train(data, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
+    assert "trained" not in _train(data, *AGENT_VIEW, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
     assert "[nvs] trained" in base
     warp = ["nvs.model.av_source_size=64", "nvs.model.av_warp=true", "nvs.model.av_crop=0"]
-    out = _train(data, *warp, f"hydra.run.dir={tmp_path / 'warp'}")  # the env reprojects it at evaluation
+    out = _train(data, *warp, f"hydra.run.dir={tmp_path / 'warp'}")  # reprojected from the env's depth at evaluation
     assert "[nvs] reprojected" in out and "[nvs] trained small on lift" in out and "[policy] trained" not in out
     res = json.loads((tmp_path / "warp" / "results.json").read_text())
     assert res["nvs"]["model"]["av_warp"] is True and res["errors"] == [] and res["nvs"]["psnr"] > 0
@@ -308,8 +313,8 @@ def test_an_onpolicy_round_trains_the_synthesizer_further_on_the_trials_the_poli
     on the demonstrations plus those frames and is the one evaluated; the policies are shared and
     a second run reuses the frames and the synthesizer."""
     data = f"data.root={tmp_path / 'data'}"
-    base = _train(data, f"hydra.run.dir={tmp_path / 'base'}")
-    rounds = ("nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=2", "nvs.onpolicy.num_steps=4")
+    base = _train(data, *AGENT_VIEW, f"hydra.run.dir={tmp_path / 'base'}")
+    rounds = (*AGENT_VIEW, "nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=2", "nvs.onpolicy.num_steps=4")
     out = _train(data, *rounds, "eval.videos=1", f"hydra.run.dir={tmp_path / 'round1'}")
     assert "[nvs] on-policy round 1: 2 trials" in out and "[nvs] round 1: trained" in out
     assert "[policy] trained" not in out and out.count("[policy] reusing") >= 2

@@ -5,7 +5,8 @@
 # A sweep definition read by `python -m synih.ablate nvs_gripper_crop`, not a config group of train.py.
 title: synthesizer with the agent view cropped around the gripper
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0]  # the agent view itself, not its reprojection
 variants:
   full_frame: [nvs.model.av_crop=0]
-  crop0.36: []           # nvs=small's default
+  crop0.36: [nvs.model.av_crop=0.36]
 grid: [full_frame, crop0.36]

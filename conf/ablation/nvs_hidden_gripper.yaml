@@ -7,6 +7,7 @@
 # A sweep definition read by `python -m synih.ablate nvs_hidden_gripper`, not a config group of train.py.
 title: gripper hidden in half the training agent views (Plücker map)
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0]  # the full agent view alone: the synthesizer it was measured with
 variants:
   visible: [++nvs.model.pose_map=plucker]
   hidden: [++nvs.model.pose_map=plucker, nvs.train.hide_gripper_prob=0.5]

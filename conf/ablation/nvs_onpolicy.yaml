@@ -9,6 +9,7 @@
 # A sweep definition read by `python -m synih.ablate nvs_onpolicy`, not a config group of train.py.
 title: synthesizer training rounds on the policy's own trials
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0.36]  # the agent view and its crop: the synthesizer it was measured with
 variants:
   rounds0: []                          # the demonstrations alone (the default)
   rounds1: [nvs.onpolicy.rounds=1]

@@ -4,6 +4,7 @@
 # A sweep definition read by `python -m synih.ablate nvs_pose_map`, not a config group of train.py.
 title: synthesizer inputs with a Plücker ray map (full / pose only / image only)
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0]  # the full agent view alone: the synthesizer it was measured with
 variants:
   full: [++nvs.model.pose_map=plucker]
   pose_only: [++nvs.model.pose_map=plucker, ++nvs.model.condition=pose_only]

@@ -4,6 +4,7 @@
 # A sweep definition read by `python -m synih.ablate nvs_resolution`, not a config group of train.py.
 title: synthesizer resolution (32 px vs 64 px at equal training time)
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0]  # the full agent view alone: the synthesizer it was measured with
 variants:
   px32: []                                              # the default synthesizer (2000 steps)
   px64: [nvs.model.image_size=64, nvs.train.num_steps=620]

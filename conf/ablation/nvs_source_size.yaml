@@ -6,7 +6,8 @@
 # A sweep definition read by `python -m synih.ablate nvs_source_size`, not a config group of train.py.
 title: the agent view's resolution the synthesizer reads
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_crop=0.36]  # the agent view and its crop, not its reprojection
 variants:
-  source64: []                               # nvs=small's default: the policy's agent view
+  source64: [nvs.model.av_source_size=0]     # the policy's agent view
   source128: [nvs.model.av_source_size=128]
 grid: [source64, source128]

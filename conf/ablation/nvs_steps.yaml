@@ -4,6 +4,7 @@
 # A sweep definition read by `python -m synih.ablate nvs_steps`, not a config group of train.py.
 title: synthesizer training steps
 views: [av_synih]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0.36]  # the agent view and its crop: the synthesizer it was measured with
 variants:
   steps2000: []                         # profile=cpu's default
   steps6000: [nvs.train.num_steps=6000]

@@ -12,6 +12,7 @@
 title: multi-task prior vs target-only synthesizer
 views: [av_synih]
 base: ["nvs.pretrain.tasks=[can,square,stack,coffee,mug_cleanup]", ++nvs.frozen=true]
+common: [nvs.model.av_warp=false, nvs.model.av_source_size=0, nvs.model.av_crop=0]  # the full agent view alone: the synthesizer it was measured with
 variants:
   target_only: []
   pretrained: [++nvs.base=<base>, ++nvs.frozen=true]

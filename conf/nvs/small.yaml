@@ -13,15 +13,16 @@ model:                   # NVSConfig overrides
   zero_terminal_snr: true
   num_inference_steps: 1
   guidance_scale: 1.0
-  av_crop: 0.36          # also read the camera-resolution agent view cropped around the gripper (a square this many
-                         # metres on a side, placed by T_AV->IH); 0: the full agent view alone. Can / Coffee, 2000
-                         # steps: 17.14 / 17.21 dB held out against 16.34 / 15.62, direct success 0.15 / 0.17 vs 0.00
-  av_source_size: 0      # > 0: read the agent view rendered at this size (the env renders it twice; training
-                         # re-renders the demonstrations from their states once), so the crop gets more pixels.
-                         # Can, 128, 2000 steps: 17.01 dB held out against 17.17, direct success 0.12 vs 0.18
-  av_warp: false         # true: read the agent view reprojected into the in-hand camera by its depth (an RGB-D agent
+  av_warp: true          # read the agent view reprojected into the in-hand camera by its depth (an RGB-D agent
                          # camera; the env renders the depth, training replays the demonstrations once) instead of
-                         # the agent view; needs av_crop: 0
+                         # the agent view. Can, 2000 steps: 21.11 dB held out, direct success 0.98 (the crop
+                         # below, av_warp false: 17.17 dB, 0.18). false for a camera without depth (a recording)
+  av_source_size: 128    # > 0: the agent view rendered at this size (the env renders it twice; training re-renders
+                         # the demonstrations from their states once); 0: the policy's. Reprojected, 128 px covers
+                         # the wrist camera's 32 px about 75 % (64 px: about 50 %)
+  av_crop: 0             # > 0 (av_warp false): also read the camera-resolution agent view cropped around the gripper
+                         # (a square this many metres on a side, placed by T_AV->IH). Can / Coffee, 0.36, 2000
+                         # steps: 17.14 / 17.21 dB held out against 16.34 / 15.62, direct success 0.15 / 0.17 vs 0.00
   pose_embedding: false  # true: the pose also enters every UNet block via the time embedding (+0.16 dB at 400 steps)
 train:                   # NVSTrainerConfig
   num_steps: 3000         # the time budget (profile) ends training first on a CPU

@@ -27,12 +27,12 @@ from synih.data.hdf5 import DemoWriter, Episode, open_dataset
 _WORKER: dict = {}
 
 
-def _init(config, src_path: str) -> None:
+def _init(config, src_path: str, warp_size: int | None = None) -> None:
     torch.set_num_threads(1)
     try:  # a raising Pool initializer makes the pool respawn workers forever: report it instead
         from synih.envs import make_env
 
-        _WORKER.update(env=make_env(config), src=open_dataset(src_path, require_rendered=False))
+        _WORKER.update(env=make_env(config), src=open_dataset(src_path, require_rendered=False), size=warp_size)
     except Exception as e:
         _WORKER["error"] = f"{type(e).__name__}: {e}"
 
@@ -105,10 +105,13 @@ def rerender(src_path, dst_path, image_size: int = 84, workers: int = 2, *, comp
 def _warp(name: str):
     if "error" in _WORKER:
         raise RuntimeError(f"rerender worker could not start: {_WORKER['error']}")
+    from synih.transforms import ReprojectAgentView
+
     env, ep = _WORKER["env"], _WORKER["src"].episode(name, fields=schema.DEMO_FIELDS)
     frames = torch.stack([env.reset_to_state(s, model_file=ep.model_file if t == 0 else None)
                           for t, s in enumerate(ep.states)])
-    return name, frames.select(keys.AV_WARP, keys.T_AV_IH)
+    av = keys.AV_IMAGE_NVS if env.config.nvs_image_size else keys.AV_IMAGE
+    return name, ReprojectAgentView(_WORKER["size"], av)(frames).select(keys.AV_WARP, keys.T_AV_IH)
 
 
 def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, source_size: int | None = None,
@@ -131,15 +134,15 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
         env_args = src.env_args
         image_hw = src.image_hw
     config = env_config_from_env_args(env_args, int(image_hw[0]) if image_hw else 84)
-    config = dataclasses.replace(config, render_cameras=(keys.AGENTVIEW,), nvs_warp_size=int(size),
+    config = dataclasses.replace(config, render_cameras=(keys.AGENTVIEW,), nvs_depth=True,
                                  nvs_image_size=int(source_size) if source_size else None)
     names = [n for split in order.values() for n in split]
     t0 = time.perf_counter()
     if workers == 0:
-        _init(config, str(src_path))
+        _init(config, str(src_path), int(size))
         pool = _Serial()
     else:
-        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(config, str(src_path)))
+        pool = mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(config, str(src_path), int(size)))
     done = {}
     try:
         for name, frames in tqdm(pool.imap(_warp, names), total=len(names), desc="reproject", unit="demo",

@@ -17,8 +17,8 @@ Output keys (synih.keys), all batch-less:
     AV_IMAGE                       uint8 [3, H, W], upright (always)
     IH_IMAGE                       uint8 [3, H, W], upright (only if EYE_IN_HAND is rendered)
     AV_IMAGE_NVS                   uint8 [3, S, S], the agent view at S = nvs_image_size (only if set)
-    AV_WARP                        uint8 [3, W, W], the agent view (at nvs_image_size, else image_size) reprojected
-                                   into the in-hand camera by its depth, W = nvs_warp_size (only if set)
+    AV_DEPTH                       float32 [1, S, S] metres, the depth of the agent view at nvs_image_size, else
+                                   image_size (only if nvs_depth)
     EEF_POS, EEF_QUAT (xyzw), GRIPPER_QPOS   float32 [3], [4], [2]
     extrinsic_key(cam)             float32 [4, 4] camera-to-world, OpenCV axes, cam in CAMERAS
     intrinsic_key(cam)             float32 [3, 3] at image_size
@@ -44,7 +44,6 @@ from torchrl.envs import EnvBase
 from synih import keys
 from synih.envs import render
 from synih.geometry import relative_pose
-from synih.images import reproject
 
 render.configure_gl_backend()  # before robosuite is imported (it reads MUJOCO_GL on import)
 
@@ -69,9 +68,9 @@ class EnvConfig:
     ``nvs_image_size``: also render the agent view at this size under ``keys.AV_IMAGE_NVS``, for a
     synthesizer that reads a finer agent view than the policy (``NVSConfig.av_source_size``); a
     real camera's frame is far larger than the policy's input, so this costs no extra sensor.
-    ``nvs_warp_size``: also render the agent view's depth and write the agent view reprojected into
-    the in-hand camera at this size under ``keys.AV_WARP`` (``NVSConfig.av_warp``; an RGB-D agent
-    camera).
+    ``nvs_depth``: also render the depth of that agent view under ``keys.AV_DEPTH``, for a
+    synthesizer that reads the agent view reprojected into the in-hand camera
+    (``NVSConfig.av_warp``; an RGB-D agent camera).
     """
 
     env_name: str = "Lift"
@@ -84,7 +83,7 @@ class EnvConfig:
     hard_reset: bool = False
     seed: int | None = 0
     nvs_image_size: int | None = None
-    nvs_warp_size: int | None = None
+    nvs_depth: bool = False
 
     def __post_init__(self):
         if self.env_name not in TASKS:
@@ -103,19 +102,21 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.{name}: expected a positive int, got {value!r}")
         if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
             raise ValueError(f"EnvConfig.seed: expected a non-negative int or None, got {self.seed!r}")
-        for name in ("nvs_image_size", "nvs_warp_size"):
-            size = getattr(self, name)
-            if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size <= 0):
-                raise ValueError(f"EnvConfig.{name}: expected a positive int or None, got {size!r}")
+        size = self.nvs_image_size
+        if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size <= 0):
+            raise ValueError(f"EnvConfig.nvs_image_size: expected a positive int or None, got {size!r}")
+        if not isinstance(self.nvs_depth, bool):
+            raise ValueError(f"EnvConfig.nvs_depth: expected true or false, got {self.nvs_depth!r}")
 
     def record(self) -> dict:
-        """The config as a plain dict, without ``nvs_image_size`` / ``nvs_warp_size`` where unset
+        """The config as a plain dict, without ``nvs_image_size`` / ``nvs_depth`` where unset
         (records written before they existed, e.g. cached evaluations and demonstration files, stay
         as they were)."""
         out = dataclasses.asdict(self)
-        for name in ("nvs_image_size", "nvs_warp_size"):
-            if out[name] is None:
-                del out[name]
+        if out["nvs_image_size"] is None:
+            del out["nvs_image_size"]
+        if not out["nvs_depth"]:
+            del out["nvs_depth"]
         return out
 
     def robosuite_kwargs(self) -> dict:
@@ -197,9 +198,9 @@ class RobosuiteEnv(EnvBase):
         if self.config.nvs_image_size:
             s = self.config.nvs_image_size
             obs[keys.AV_IMAGE_NVS] = Unbounded(**{**image, "shape": (3, s, s)})
-        if self.config.nvs_warp_size:
-            s = self.config.nvs_warp_size
-            obs[keys.AV_WARP] = Unbounded(**{**image, "shape": (3, s, s)})
+        if self.config.nvs_depth:
+            s = self.config.nvs_image_size or H
+            obs[keys.AV_DEPTH] = Unbounded(shape=(1, s, s), dtype=torch.float32, device=self.device)
         obs[keys.EEF_POS] = Unbounded(shape=(3,), dtype=torch.float32, device=self.device)
         obs[keys.EEF_QUAT] = Bounded(-1.0, 1.0, shape=(4,), dtype=torch.float32, device=self.device)
         gripper_dim = np.asarray(rs_obs["robot0_gripper_qpos"]).shape
@@ -252,10 +253,10 @@ class RobosuiteEnv(EnvBase):
         if self.render_ih:
             out[keys.IH_IMAGE] = self._render(keys.EYE_IN_HAND)
         cfg = self.config
-        if cfg.nvs_warp_size:  # one RGB-D render serves the finer agent view too
-            rgb, depth = self._render_rgbd(keys.AGENTVIEW, cfg.nvs_image_size or cfg.image_size)
-            if cfg.nvs_image_size:
-                out[keys.AV_IMAGE_NVS] = rgb
+        if cfg.nvs_depth and cfg.nvs_image_size:  # one RGB-D render: the finer agent view and its depth
+            out[keys.AV_IMAGE_NVS], out[keys.AV_DEPTH] = self._render_rgbd(keys.AGENTVIEW, cfg.nvs_image_size)
+        elif cfg.nvs_depth:
+            out[keys.AV_DEPTH] = self._render_rgbd(keys.AGENTVIEW, cfg.image_size)[1]
         elif cfg.nvs_image_size:
             out[keys.AV_IMAGE_NVS] = self._render(keys.AGENTVIEW, cfg.nvs_image_size)
         out[keys.EEF_POS] = _float32(rs_obs["robot0_eef_pos"])
@@ -267,9 +268,6 @@ class RobosuiteEnv(EnvBase):
             out[keys.intrinsic_key(cam)] = self._intrinsics[cam].clone()
             out[keys.fovy_key(cam)] = self._fovy[cam].clone()
         out[keys.T_AV_IH] = _float32(relative_pose(poses[keys.AGENTVIEW], poses[keys.EYE_IN_HAND]))
-        if cfg.nvs_warp_size:
-            out[keys.AV_WARP] = reproject(rgb[None], depth[None], self._fovy[keys.AGENTVIEW], out[keys.T_AV_IH][None],
-                                          self._fovy[keys.EYE_IN_HAND], cfg.nvs_warp_size)[0]
         return out
 
     # ---------------------------------------------------------------- EnvBase API

@@ -152,6 +152,16 @@ def recovery_share(direct: float, av: float, gtih: float) -> float | None:
     return (direct - av) / gain if round(gain, 6) >= GAIN_MIN else None
 
 
+def synthesizer_label(nvs: dict | None) -> str:
+    """What the synthesizer of a results record reads, from its model settings: ``reprojected``
+    (the agent view drawn in the in-hand camera by its depth), ``crop`` (the agent view and its
+    crop around the gripper) or ``agent view`` (the full agent view alone); – where unknown."""
+    model = (nvs or {}).get("model")
+    if not isinstance(model, dict):
+        return "–"
+    return "reprojected" if model.get("av_warp") else "crop" if model.get("av_crop") else "agent view"
+
+
 def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the results table (tasks x view configs, ``mean ± std`` success,
     the direct protocol's recovery of the in-hand gain where all three sources ran, NVS metrics),
@@ -170,10 +180,12 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
             share = recovery.get(t)
             row.append("–" if share is None else f"{share:.0%}")
         nvs = next((cells[(t, lab)]["nvs"] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
+        row.append(synthesizer_label(nvs) if nvs else "–")
         row.append(f"{nvs['psnr']:.2f} dB / {nvs['ssim']:.3f}" if nvs else "–")
         row.append(f"{nvs['ms_per_frame']:.1f}" if nvs and "ms_per_frame" in nvs else "–")
         rows.append(row)
-    return ["task", *labels, *(["direct recovery"] if recovery else []), "NVS PSNR / SSIM", "NVS ms/frame"], rows
+    head = ["task", *labels, *(["direct recovery"] if recovery else []), "synthesizer", "NVS PSNR / SSIM", "NVS ms/frame"]
+    return head, rows
 
 
 def format_results(results: list[dict]) -> str:

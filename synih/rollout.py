@@ -49,7 +49,7 @@ from synih import keys
 from synih.envs import EnvConfig, make_env
 from synih.modules.policy import VisuomotorPolicy, load_policy
 from synih.modules.policy_module import PolicyActor, chunk_executor, obs_history_transforms
-from synih.transforms import SynthesizeInHand
+from synih.transforms import ReprojectAgentView, SynthesizeInHand
 from synih.video import FrameRecorder, write_mp4
 
 log = logging.getLogger("synih")
@@ -196,13 +196,25 @@ class StepInputWithout(Transform):
         return tensordict.exclude(*self.dropped)
 
 
-def split_in_hand_source(source: Transform | None) -> tuple[list[Transform], list[SynthesizeInHand]]:
-    """The in-hand source's transforms (one, or a Compose) as (per env step, once per query):
-    synthesis transforms run once per policy query, the rest (e.g. PerturbPose) at every step."""
-    parts = [] if source is None else list(source.transforms) if isinstance(source, Compose) else [source]
+QUERY_TIME = (ReprojectAgentView, SynthesizeInHand)  # what the policy's query needs, not every env step
+
+
+def split_in_hand_source(source: Transform | None) -> tuple[list[Transform], list[Transform]]:
+    """The in-hand source's transforms (one, or a Compose, possibly nested) as (per env step, once
+    per query): the synthesis and the reprojection it reads run once per policy query, the rest
+    (e.g. PerturbPose) at every step, in their order."""
+    def flat(t):
+        return [x for part in t.transforms for x in flat(part)] if isinstance(t, Compose) else [t]
+
+    parts = [] if source is None else flat(source)
     for t in parts:
         t.reset_parent()
-    return [t for t in parts if not isinstance(t, SynthesizeInHand)], [t for t in parts if isinstance(t, SynthesizeInHand)]
+    return [t for t in parts if not isinstance(t, QUERY_TIME)], [t for t in parts if isinstance(t, QUERY_TIME)]
+
+
+def _io(t: Transform) -> tuple[list, list]:
+    """(in_keys, out_keys) of a query-time transform (a synthesis transform's are its module's)."""
+    return (t.module.in_keys, t.module.out_keys) if isinstance(t, SynthesizeInHand) else (t.in_keys, t.out_keys)
 
 
 def make_eval_env(
@@ -219,14 +231,14 @@ def make_eval_env(
     or written by the transform) and raises a one-line ValueError naming the missing ones.
     """
     per_step, on_query = split_in_hand_source(in_hand_transform_factory() if in_hand_transform_factory else None)
-    written = {k for t in on_query for k in t.module.out_keys}
-    read = [k for t in on_query for k in t.module.in_keys]
+    written = {k for t in on_query for k in _io(t)[1]}
+    read = [k for t in on_query for k in _io(t)[0] if k not in written]  # the env's: stacked per window
     images = [k for k in policy.config.image_keys if k not in written]  # the synthesized one is stacked already
     spec = base.observation_spec  # the synthesizer's other inputs are stacked too, each with its own event ndim
     extra = {k: len(spec[k].shape) - base.batch_dims for k in dict.fromkeys(read) if k not in images and k in spec.keys(True, True)}
     parts = [StepInputWithout([*PolicyActor(policy).in_keys, *extra]), *per_step]
     if recorder is not None:
-        recorder.hold(written)
+        recorder.hold({k for t in on_query if isinstance(t, SynthesizeInHand) for k in t.module.out_keys})
     parts += [recorder] if recorder is not None else []
     parts += [obs_history_transforms(policy.config, images, extra), chunk_executor(), *on_query]
     parts += [recorder.tap()] if recorder is not None and recorder.held else []

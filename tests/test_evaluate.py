@@ -109,15 +109,17 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
             "av_synih": np.array([[1, 1], [0, 1]])}
     sources = {"av": ("none", "AV"), "av_gtih": ("render", "AV+GT-IH"), "av_synih": ("nvs", "AV+Syn-IH")}
     for i, (views, s) in enumerate(reversed(runs.items())):  # any order: columns follow the in-hand source
-        kw = dict(av_only=runs["av"], nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0}) if views == "av_synih" else {}
+        kw = dict(av_only=runs["av"], nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0,
+                                                         "model": {"av_warp": True}}) if views == "av_synih" else {}
         source, label = sources[views]
         write_results(tmp_path / str(i), build_results("lift", views, "fmp", seeds, s, in_hand_source=source,
                                                        label=label, **kw))
     main([str(tmp_path)])
     table = (tmp_path / "results.md").read_text()
-    assert ("| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | direct recovery | NVS PSNR / SSIM "
-            "| NVS ms/frame |") in table
-    assert "| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | 21.00 dB / 0.800 | 5.0 |" in table
+    assert ("| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | direct recovery | synthesizer "
+            "| NVS PSNR / SSIM | NVS ms/frame |") in table
+    assert ("| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | reprojected | 21.00 dB / 0.800 "
+            "| 5.0 |") in table
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].startswith("task,config") and len(rows) == 5
     assert (tmp_path / "results.png").stat().st_size > 1000
@@ -130,7 +132,7 @@ def _sweep_results(av_only_from_av: bool = True) -> list[dict]:
     return [build_results("can", "av", "fmp", seeds, av, in_hand_source="none"),
             build_results("can", "av_gtih", "fmp", seeds, np.array([[1, 1], [1, 0]]), in_hand_source="render"),
             build_results("can", "av_synih", "fmp", seeds, dual, av_only=av_only, in_hand_source="nvs",
-                          nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0})]
+                          nvs={"psnr": 21.0, "ssim": 0.8, "ms_per_frame": 5.0, "model": {"av_warp": True}})]
 
 
 def test_published_results_regenerate_the_table_from_the_committed_layout(tmp_path):
@@ -145,7 +147,7 @@ def test_published_results_regenerate_the_table_from_the_committed_layout(tmp_pa
     assert len(loaded) == 3 and check_consistency(loaded) == []
     main([str(tmp_path / "cpu"), "--out", str(tmp_path / "report")])
     table = (tmp_path / "report" / "results.md").read_text()
-    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | 21.00 dB / 0.800 | 5.0 |" in table
+    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 100% | reprojected | 21.00 dB / 0.800 | 5.0 |" in table
     with pytest.raises(FileNotFoundError, match="no results.json"):
         load_results(tmp_path / "report")
 

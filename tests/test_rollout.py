@@ -70,6 +70,36 @@ def test_synthesis_runs_once_per_query_on_the_window_and_reuses_repeated_frames(
     assert not torch.equal(rollout[1][keys.IH_IMAGE][0], rollout[1][keys.IH_IMAGE][1])  # two env steps, two views
 
 
+def test_a_reprojecting_synthesizer_reads_the_window_of_the_agent_view_drawn_in_the_wrist_camera():
+    """Compose(PerturbPose, ReprojectAgentView, SynthesizeInHand): the pose is perturbed at every
+    env step, the agent view is reprojected and synthesized once per query on the stacked window
+    ([obs_horizon, ...], what the policy reads), from the depth the env renders."""
+    from torchrl.envs.transforms import Compose
+    from zeronvs_fixture import tiny_config
+
+    from synih.modules.nvs import NVSConfig, NVSModel, NVSModule
+    from synih.transforms import PerturbPose, ReprojectAgentView, SynthesizeInHand
+
+    torch.manual_seed(0)
+    cfg = NVSConfig(**{**tiny_config().to_dict(), "latent": "pixel", "image_size": 16, "unet_channels": (32, 64),
+                       "unet_attention": (False, True), "objective": "regression", "av_warp": True})
+    module = NVSModule(NVSModel(cfg), in_keys=(keys.AV_WARP, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)), out_hw=(32, 32))
+    synth, policy = SynthesizeInHand(module), tiny_policy("av_synih")
+    source = Compose(PerturbPose(0.0, 0.0), Compose(ReprojectAgentView(16), synth))
+    base = make_env(EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,), horizon=8, nvs_depth=True))
+    env = make_eval_env(policy, base, lambda: source)
+    try:
+        rollout = run_trial(env, PolicyActor(policy), seed=3, repeat=0, queries=2)
+    finally:
+        env.close()
+    assert synth.frames == 5  # as without the reprojection: reset + 2 queries x 2 frames, the reset's repeated
+    for td in (rollout[0], rollout[1]):
+        assert td[keys.AV_WARP].shape == (2, 3, 16, 16) and td[keys.IH_IMAGE].shape == (2, 3, 32, 32)
+        assert td[keys.AV_WARP].float().mean() > 10  # the scene, not an empty image
+        alone = synth.module(td.select(keys.AV_WARP, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)).clone())
+        assert (td[keys.IH_IMAGE].int() - alone.get(keys.IH_IMAGE).int()).abs().max() <= 1
+
+
 def test_evaluate_policy_returns_a_seed_by_repeat_array_of_outcomes():
     out = evaluate_policy(tiny_policy(), env_config(), seeds=[0, 3], repeats=2, max_steps=6)
     assert out.success.shape == (2, 2) and out.success.dtype == np.int64

@@ -49,3 +49,32 @@ def test_transform_passes_the_env_spec_check(name, batched):
         assert td[keys.T_AV_IH].shape == (*lead, 4, 4)
     finally:
         env.close()
+
+
+def test_the_reprojection_reads_the_pose_a_calibration_error_perturbed():
+    """Compose(PerturbPose, ReprojectAgentView): the agent view is drawn from the pose the
+    synthesizer reads, so a hand-eye error moves the drawn scene (and none leaves it as it was);
+    leading dims (batch, window) are kept."""
+    import math
+
+    from tensordict import TensorDict
+
+    from synih.transforms import ReprojectAgentView
+
+    gen = torch.Generator().manual_seed(0)
+    frames = TensorDict({
+        keys.AV_IMAGE: torch.randint(0, 256, (2, 1, 3, 16, 16), generator=gen, dtype=torch.uint8),
+        keys.AV_DEPTH: torch.ones(2, 1, 1, 16, 16),
+        keys.T_AV_IH: torch.eye(4).repeat(2, 1, 1, 1),
+        keys.fovy_key(keys.AGENTVIEW): torch.full((2, 1, 1), math.radians(60.0)),
+        keys.fovy_key(keys.EYE_IN_HAND): torch.full((2, 1, 1), math.radians(60.0)),
+    }, batch_size=[2, 1])
+    exact = ReprojectAgentView(16)(frames.clone()).get(keys.AV_WARP)
+    assert exact.shape == (2, 1, 3, 16, 16) and torch.equal(exact, frames.get(keys.AV_IMAGE))  # same camera: itself
+    for trans_mm, moved in ((0.0, False), (50.0, True)):
+        noise = PerturbPose(rot_deg=0.0, trans_mm=trans_mm, seed=0)
+        noise.new_episodes(frames.batch_size)
+        warp = Compose(noise, ReprojectAgentView(16))(frames.clone()).get(keys.AV_WARP)
+        assert torch.equal(warp, exact) != moved
+    with pytest.raises(ValueError, match="ReprojectAgentView: size=0"):
+        ReprojectAgentView(0)

@@ -247,21 +247,25 @@ class FinerAgentView(DemoBuffer):
 
     def __init__(self, buffer: DemoBuffer, finer: DemoBuffer):
         self.path, self.splits, self.stats_dict = buffer.path, buffer.splits, buffer.stats_dict
-        self._frames = {}
-        for split in self.splits:
-            base, fine = buffer.frames(split), finer.frames(split) if split in finer.splits else None
-            if fine is None or fine.batch_size != base.batch_size:
-                got = "none" if fine is None else fine.batch_size[0]
-                raise ValueError(f"{finer.path}: split {split!r} has {got} frames, {buffer.path} has "
-                                 f"{base.batch_size[0]}: not the same demonstrations re-rendered")
-            ends = torch.tensor([0, base.batch_size[0] - 1])
-            a, b = (t.get(keys.T_AV_IH)[ends].as_subclass(torch.Tensor) for t in (base, fine))
-            if not torch.allclose(a, b, atol=1e-4):
-                raise ValueError(f"{finer.path}: split {split!r}'s camera poses differ from {buffer.path}'s: not the "
-                                 "same demonstrations re-rendered")
-            frames = base.select(*base.keys(True, True)).unlock_()
-            frames.set(keys.AV_IMAGE, fine.get(keys.AV_IMAGE))
-            self._frames[split] = frames
+        self._frames = {split: _with_agent_view(buffer, split, finer.frames(split) if split in finer.splits else None,
+                                                keys.AV_IMAGE, finer.path, "not the same demonstrations re-rendered")
+                        for split in self.splits}
+
+
+def _with_agent_view(buffer: DemoBuffer, split: str, other: TensorDict | None, key, source, why: str) -> TensorDict:
+    """``buffer``'s frames of ``split`` with their agent view taken from ``other``'s ``key``, once
+    ``other`` is checked to hold the same frames (count and T_AV->IH); ``source`` and ``why`` name
+    it in the one-line error otherwise."""
+    base = buffer.frames(split)
+    if other is None or other.batch_size != base.batch_size:
+        got = "none" if other is None else other.batch_size[0]
+        raise ValueError(f"{source}: split {split!r} has {got} frames, {buffer.path} has {base.batch_size[0]}: {why}")
+    a, b = (t.get(keys.T_AV_IH).as_subclass(torch.Tensor) for t in (base, other))
+    if not torch.allclose(a, b, atol=1e-4):
+        raise ValueError(f"{source}: split {split!r}'s camera poses differ from {buffer.path}'s: {why}")
+    frames = base.select(*base.keys(True, True)).unlock_()
+    frames.set(keys.AV_IMAGE, other.get(key))
+    return frames
 
 
 class ReprojectedAgentView(DemoBuffer):
@@ -274,22 +278,10 @@ class ReprojectedAgentView(DemoBuffer):
     def __init__(self, buffer: DemoBuffer, warps):
         self.path, self.splits, self.stats_dict = buffer.path, buffer.splits, buffer.stats_dict
         warps = Path(warps)
-        self._frames = {}
-        for split in self.splits:
-            base = buffer.frames(split)
-            if not (warps / split / "meta.json").exists():
-                raise ValueError(f"{warps}: no {split!r} split; expected the reprojected agent views of {buffer.path}")
-            warp = TensorDict.load_memmap(warps / split)
-            if warp.batch_size != base.batch_size:
-                raise ValueError(f"{warps}: split {split!r} has {warp.batch_size[0]} frames, {buffer.path} has "
-                                 f"{base.batch_size[0]}: not this buffer's demonstrations")
-            a, b = (t.get(keys.T_AV_IH).as_subclass(torch.Tensor) for t in (base, warp))
-            if not torch.allclose(a, b, atol=1e-4):
-                raise ValueError(f"{warps}: split {split!r}'s camera poses differ from {buffer.path}'s: not this "
-                                 "buffer's demonstrations")
-            frames = base.select(*base.keys(True, True)).unlock_()
-            frames.set(keys.AV_IMAGE, warp.get(keys.AV_WARP))
-            self._frames[split] = frames
+        loaded = {split: TensorDict.load_memmap(warps / split) if (warps / split / "meta.json").exists() else None
+                  for split in self.splits}
+        self._frames = {split: _with_agent_view(buffer, split, loaded[split], keys.AV_WARP, warps,
+                                                "not this buffer's demonstrations") for split in self.splits}
 
 
 def plain(frames: TensorDict) -> TensorDict:

@@ -291,7 +291,8 @@ def test_a_longer_synthesizer_continues_the_shorter_run_of_its_settings(buffer, 
         with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
             return compose("config", overrides=["profile=smoke", "profile_name=smoke", "logger=none",
                                                 f"data.root={Path(buffer.path).parents[1]}", "nvs.train.checkpoint_every=4",
-                                                "nvs.train.val_every=4", *overrides])
+                                                "nvs.train.val_every=4", "nvs.model.av_warp=false",  # trains on `buffer`
+                                                "nvs.model.av_source_size=0", *overrides])
 
     short = stage_nvs(cfg("nvs.train.num_steps=4")).parent
     longer = stage_nvs(cfg("nvs.train.num_steps=8")).parent

@@ -154,14 +154,6 @@ def av_warp(cfg: DictConfig) -> bool:
     return bool((cfg.nvs.get("model") or {}).get("av_warp"))
 
 
-def nvs_model_size(cfg: DictConfig) -> int:
-    """The synthesizer's image size (``nvs.model.image_size``, else its preset's)."""
-    from synih.modules.nvs import NVSConfig
-
-    size = (cfg.nvs.get("model") or {}).get("image_size")
-    return int(size) if size else NVSConfig.preset(cfg.nvs.get("preset", "small")).image_size
-
-
 def nvs_env_settings(cfg: DictConfig) -> dict:
     """The ``EnvConfig`` fields the synthesizer's extra inputs need: the finer agent view
     (``nvs_image_size``) and, to reproject it, its depth (``nvs_depth``)."""
@@ -173,58 +165,58 @@ def nvs_env_settings(cfg: DictConfig) -> dict:
     return out
 
 
+def _beside_demos(cfg: DictConfig, name: str, what: str, build) -> Path:
+    """``data.root/<task>/<name>``, made from the task's demonstrations by ``build(src, path)``
+    (which returns the line to print) once, and again when they change: ``<name>.source.json``
+    records which it was made from; jobs sharing ``data.root`` take turns (a lock)."""
+    from synih.artifacts import file_lock
+    from synih.data.buffer import fingerprint
+    from synih.files import write_json
+
+    if cfg.task.get("env_name") is None:
+        raise ValueError(f"{what}: task={cfg.task.name} is a recording, not a simulated task; its demonstrations "
+                         "cannot be replayed")
+    src = ensure_demos(cfg)
+    path = src.with_name(name)
+    record = path.with_name(path.name + ".source.json")
+    with file_lock(path.with_name(path.name + ".lock"), f"{what} of {src}"):
+        want = fingerprint(src)
+        if path.exists() and record.exists() and json.loads(record.read_text()) == want:
+            return path
+        line = build(src, path)
+        write_json(record, want)
+        print(line)
+    return path
+
+
 def reprojected_views(cfg: DictConfig, buffer) -> Path:
     """The agent views of ``buffer``'s demonstrations reprojected into the in-hand camera (replayed
     from their states, :func:`synih.data.rerender.render_warps`) at the synthesizer's size, from
     the agent view at ``nvs.model.av_source_size`` (else the demonstrations' own):
-    ``demos.warp<size>[.from<source>px]`` beside ``demos.hdf5``, rendered once and again when the
-    demonstrations change (``<name>.source.json``)."""
-    from synih.artifacts import file_lock
-    from synih.data.buffer import fingerprint
+    ``demos.warp<size>[.from<source>px]`` beside ``demos.hdf5`` (:func:`_beside_demos`)."""
     from synih.data.rerender import render_warps
-    from synih.files import write_json
 
-    size, source = nvs_model_size(cfg), av_source_size(cfg)
-    if cfg.task.get("env_name") is None:
-        raise ValueError(f"nvs.model.av_warp: task={cfg.task.name} is a recording, not a simulated task; its agent "
-                         "view's depth cannot be rendered")
-    src = ensure_demos(cfg)
-    path = src.with_name(f"{src.stem}.warp{size}" + (f".from{source}px" if source else ""))
-    record = path.with_name(path.name + ".source.json")
-    with file_lock(path.with_name(path.name + ".lock"), f"the reprojection of {src}"):
-        want = fingerprint(src)
-        if path.exists() and record.exists() and json.loads(record.read_text()) == want:
-            return path
+    size, source = nvs_configs(cfg)[0].image_size, av_source_size(cfg)
+
+    def build(src, path):
         order = {split: buffer.demo_names(split) for split in buffer.splits}
         done = render_warps(src, path, order, size, source or None, workers=max(1, int(cfg.collect.workers)))
-        write_json(record, want)
-        print(f"[nvs] reprojected {done['frames']} agent views into the in-hand camera in {done['seconds']:.0f} s -> {path}")
-    return path
+        return f"[nvs] reprojected {done['frames']} agent views into the in-hand camera in {done['seconds']:.0f} s -> {path}"
+
+    return _beside_demos(cfg, f"demos.warp{size}" + (f".from{source}px" if source else ""),
+                         "nvs.model.av_warp: the reprojection", build)
 
 
 def rendered_demos(cfg: DictConfig, size: int) -> Path:
     """The task's demonstrations re-rendered from their states at ``size`` px, ``demos.<size>px.hdf5``
-    beside ``demos.hdf5``: rendered once (jobs sharing ``data.root`` take turns) and again when
-    the demonstrations change (``<name>.source.json`` records which it was rendered from)."""
-    from synih.artifacts import file_lock
-    from synih.data.buffer import fingerprint
+    beside ``demos.hdf5`` (:func:`_beside_demos`)."""
     from synih.data.rerender import rerender
-    from synih.files import write_json
 
-    if cfg.task.get("env_name") is None:
-        raise ValueError(f"nvs.model.av_source_size={size}: task={cfg.task.name} is a recording, not a simulated task; "
-                         "its agent view cannot be rendered at another size")
-    src = ensure_demos(cfg)
-    path = src.with_name(f"{src.stem}.{size}px.hdf5")
-    record = path.with_name(path.name + ".source.json")
-    with file_lock(path.with_name(path.name + ".lock"), f"the rendering of {path}"):
-        want = fingerprint(src)
-        if path.exists() and record.exists() and json.loads(record.read_text()) == want:
-            return path
+    def build(src, path):
         done = rerender(src, path, image_size=size, workers=max(1, int(cfg.collect.workers)))  # atomic (DemoWriter)
-        write_json(record, want)
-        print(f"[nvs] rendered {done['demos']} demonstrations at {size} px in {done['seconds']:.0f} s -> {path}")
-    return path
+        return f"[nvs] rendered {done['demos']} demonstrations at {size} px in {done['seconds']:.0f} s -> {path}"
+
+    return _beside_demos(cfg, f"demos.{size}px.hdf5", f"nvs.model.av_source_size={size}: the rendering", build)
 
 
 def nvs_buffer(cfg: DictConfig):

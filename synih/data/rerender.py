@@ -125,9 +125,10 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
     import dataclasses
     import os
     import shutil
-    import uuid
 
     from tqdm.auto import tqdm
+
+    from synih.files import temp_name
 
     out = Path(out_dir)
     with open_dataset(src_path, require_rendered=False) as src:
@@ -151,7 +152,7 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
     finally:
         pool.terminate()
         pool.join()
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp = temp_name(out, suffix="")
     try:
         for split, split_names in order.items():
             torch.cat([done[n] for n in split_names]).memmap_(tmp / split)

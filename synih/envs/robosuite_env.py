@@ -222,20 +222,19 @@ class RobosuiteEnv(EnvBase):
         )
 
     # ---------------------------------------------------------------- observations
-    def _render(self, camera: str, size: int | None = None) -> torch.Tensor:
+    def _render(self, camera: str, size: int | None = None, depth: bool = False):
         """uint8 [3, S, S] at ``size`` (default image_size), upright: MuJoCo reads pixels bottom
-        row first, so flip rows once."""
+        row first, so flip rows once. ``depth``: also its depth, float32 [1, S, S] in metres
+        along the camera's axis, from the same render."""
         size = size or self.config.image_size
-        img = self.robosuite_env.sim.render(camera_name=camera, width=size, height=size)
-        return torch.from_numpy(np.ascontiguousarray(img[::-1])).permute(2, 0, 1).contiguous()
-
-    def _render_rgbd(self, camera: str, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """uint8 [3, S, S] and its depth float32 [1, S, S] in metres along the camera's axis, upright."""
         sim = self.robosuite_env.sim
-        img, depth = sim.render(camera_name=camera, width=size, height=size, depth=True)
-        depth = camera_utils.get_real_depth_map(sim, np.ascontiguousarray(depth[::-1]))
+        out = sim.render(camera_name=camera, width=size, height=size, depth=depth)
+        img = out[0] if depth else out
         rgb = torch.from_numpy(np.ascontiguousarray(img[::-1])).permute(2, 0, 1).contiguous()
-        return rgb, torch.from_numpy(np.asarray(depth, dtype=np.float32)).reshape(1, size, size)
+        if not depth:
+            return rgb
+        metres = camera_utils.get_real_depth_map(sim, np.ascontiguousarray(out[1][::-1]))
+        return rgb, torch.from_numpy(np.asarray(metres, dtype=np.float32)).reshape(1, size, size)
 
     def camera_poses(self) -> dict[str, np.ndarray]:
         """Camera-to-world [4, 4] float64 (OpenCV axes) of every camera in keys.CAMERAS, now."""
@@ -249,14 +248,15 @@ class RobosuiteEnv(EnvBase):
         rs_obs = rs._get_observations(force_update=True)
         out = TensorDict({}, batch_size=[], device=self.device)
         self.activate_render_context()
-        out[keys.AV_IMAGE] = self._render(keys.AGENTVIEW)
+        cfg = self.config
+        if cfg.nvs_depth and not cfg.nvs_image_size:  # one RGB-D render: the agent view and its depth
+            out[keys.AV_IMAGE], out[keys.AV_DEPTH] = self._render(keys.AGENTVIEW, depth=True)
+        else:
+            out[keys.AV_IMAGE] = self._render(keys.AGENTVIEW)
         if self.render_ih:
             out[keys.IH_IMAGE] = self._render(keys.EYE_IN_HAND)
-        cfg = self.config
         if cfg.nvs_depth and cfg.nvs_image_size:  # one RGB-D render: the finer agent view and its depth
-            out[keys.AV_IMAGE_NVS], out[keys.AV_DEPTH] = self._render_rgbd(keys.AGENTVIEW, cfg.nvs_image_size)
-        elif cfg.nvs_depth:
-            out[keys.AV_DEPTH] = self._render_rgbd(keys.AGENTVIEW, cfg.image_size)[1]
+            out[keys.AV_IMAGE_NVS], out[keys.AV_DEPTH] = self._render(keys.AGENTVIEW, cfg.nvs_image_size, depth=True)
         elif cfg.nvs_image_size:
             out[keys.AV_IMAGE_NVS] = self._render(keys.AGENTVIEW, cfg.nvs_image_size)
         out[keys.EEF_POS] = _float32(rs_obs["robot0_eef_pos"])

@@ -6,7 +6,9 @@ resized to the policy's input size, T_AV->IH(t) = inv(T_W->AV) @ T_W->gripper(t)
 from the gripper pose and the :class:`CameraRig`) inside ``synih.rollout.make_eval_env``: CatFrames
 history ("same" padding at the start), TorchRL's ``MultiAction`` executing each chunk, and
 ``SynthesizeInHand`` around the NVS module, run once per policy query on the ``obs_horizon``
-frames it reads. :meth:`DeployLoop.step` is one :class:`PolicyActor` query and its chunk of
+frames it reads (after ``ReprojectAgentView`` for a synthesizer that reads the agent view
+reprojected by its depth: the robot's observations then carry ``av_depth``, and the rig the
+in-hand camera's fovy). :meth:`DeployLoop.step` is one :class:`PolicyActor` query and its chunk of
 ``n_action_steps`` control steps, each an ``act``, a wait for the rate, then an ``observe``.
 
 A :class:`RateLimiter` holds every control step to ``rate_hz``; late steps are counted as
@@ -46,12 +48,12 @@ from synih import keys
 from synih.deploy_log import TIMINGS, DeployLog, summarize_log, write_frames
 from synih.envs.robot_env import RobotEnv
 from synih.images import resize_image
-from synih.modules.nvs import NVSModule
+from synih.modules.nvs import NVSModule, condition_key
 from synih.modules.policy import VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor
 from synih.robot import CameraRig, Robot
 from synih.rollout import make_eval_env
-from synih.transforms import SynthesizeInHand
+from synih.transforms import synthesis_transform
 
 logger = logging.getLogger("synih.deploy")
 
@@ -143,14 +145,26 @@ class DeployLoop:
                 raise ValueError(f"DeployLoop: nvs given but the policy reads only {cfg.image_keys}")
             if not isinstance(nvs, NVSModule) or nvs.out_keys != [keys.IH_IMAGE]:
                 raise ValueError(f"DeployLoop: nvs must be an NVSModule writing {keys.IH_IMAGE}")
-            if nvs.out_hw not in (None, tuple(cfg.image_size)):
-                raise ValueError(f"DeployLoop: nvs.out_hw={nvs.out_hw}, expected None or the policy's image_size {tuple(cfg.image_size)}")
+            model_cfg = nvs.model.config
+            if nvs.in_keys[0] != condition_key(model_cfg):
+                raise ValueError(f"DeployLoop: nvs reads {nvs.in_keys[0]}, but its model reads {condition_key(model_cfg)}; "
+                                 "build the NVSModule without in_keys")
+            reads_policy_view = condition_key(model_cfg) == keys.AV_IMAGE
+            hw = tuple(cfg.image_size)
+            if reads_policy_view and nvs.out_hw not in (None, hw):
+                raise ValueError(f"DeployLoop: nvs.out_hw={nvs.out_hw}, expected None or the policy's image_size {hw}")
+            if not reads_policy_view and nvs.out_hw != hw:
+                raise ValueError(f"DeployLoop: nvs.out_hw={nvs.out_hw}, expected the policy's image_size {hw}: the model "
+                                 f"reads {condition_key(model_cfg)}, not the policy's agent view")
         self.robot, self.policy, self.rig, self.nvs = robot, policy.eval(), rig, nvs
         self.actor = PolicyActor(self.policy, seed=seed)
         self.rate = rate_limiter if rate_limiter is not None else (RateLimiter(rate_hz) if rate_hz else None)
-        self.synthesis = SynthesizeInHand(nvs) if nvs is not None else None
-        self.base = RobotEnv(robot, rig, cfg.image_size, cfg.action_dim, after_act=self._executed)
-        self.env = make_eval_env(self.policy, self.base, (lambda: self.synthesis) if self.synthesis is not None else None)
+        transform, self.synthesis = synthesis_transform(nvs) if nvs is not None else (None, None)
+        model_cfg = nvs.model.config if nvs is not None else None
+        self.base = RobotEnv(robot, rig, cfg.image_size, cfg.action_dim, after_act=self._executed,
+                             nvs_image_size=(model_cfg.av_source_size or None) if model_cfg else None,
+                             depth=bool(model_cfg and model_cfg.av_warp))
+        self.env = make_eval_env(self.policy, self.base, (lambda: transform) if transform is not None else None)
         self.t = self.queries = self.synthesized = 0
         self._sums = dict.fromkeys(TIMINGS, 0.0)
         self._t_start = time.perf_counter()
@@ -309,7 +323,7 @@ class DeployLoop:
 
 def rig_from_demos(calib_path, demos_path) -> CameraRig:
     """The deployment calibration of a recorded task: T_gripper->IH from the calibration file,
-    T_W->AV and the agent-view fovy from the imported demonstrations (their first frame), so the
+    T_W->AV and both cameras' fovy from the imported demonstrations (their first frame), so the
     loop conditions NVS exactly as in training. The agent-view camera must not have moved since."""
     from synih.data.calibration import load_calibration
     from synih.data.hdf5 import open_dataset
@@ -318,7 +332,7 @@ def rig_from_demos(calib_path, demos_path) -> CameraRig:
     with open_dataset(demos_path) as reader:
         td = reader.tensordict(reader.demos[0])[0]
     return CameraRig(calib.T_gripper_ih, td.get(keys.extrinsic_key(keys.AGENTVIEW)).double().numpy(),
-                     float(td.get(FOVY_AV).item()))
+                     float(td.get(FOVY_AV).item()), float(td.get(keys.fovy_key(keys.EYE_IN_HAND)).item()))
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -356,9 +370,12 @@ def _run(a) -> int:
         raise ValueError(f"--robot sim renders square images; the policy in {a.policy} expects {h}x{w}")
     nvs = None
     if a.nvs:
-        nvs = NVSModule(load_nvs(a.nvs).to(device), num_steps=a.nvs_steps, seed=a.seed)
-    robot = SimRobot(EnvConfig(env_name=sim_env_name(a.policy, a.task), image_size=h, horizon=a.steps, seed=a.seed),
-                     render_in_hand=a.render_in_hand, seed=a.seed)
+        nvs = NVSModule(load_nvs(a.nvs).to(device), num_steps=a.nvs_steps, seed=a.seed, out_hw=(h, w))
+    model_cfg = nvs.model.config if nvs is not None else None  # what the synthesizer reads besides the policy's view
+    config = EnvConfig(env_name=sim_env_name(a.policy, a.task), image_size=h, horizon=a.steps, seed=a.seed,
+                       nvs_image_size=(model_cfg.av_source_size or None) if model_cfg else None,
+                       nvs_depth=bool(model_cfg and model_cfg.av_warp))
+    robot = SimRobot(config, render_in_hand=a.render_in_hand, seed=a.seed)
     try:
         loop = DeployLoop(robot, policy, robot.rig, a.log, nvs, rate_hz=a.rate or None, seed=a.seed, log_chunk=a.log_chunk,
                           meta={"robot": "sim", "task": a.task, "policy_dir": str(a.policy), "nvs_dir": str(a.nvs or "")})

@@ -21,6 +21,16 @@ def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return y[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
+def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """[H, W] depth -> [h, w] float32, nearest (each output pixel takes the reading at its centre):
+    averaging would invent depths between a foreground edge and the background behind it."""
+    depth = np.asarray(depth, dtype=np.float32)
+    h, w = size
+    rows = ((np.arange(h) + 0.5) * depth.shape[0] / h).astype(np.int64)
+    cols = ((np.arange(w) + 0.5) * depth.shape[1] / w).astype(np.int64)
+    return np.ascontiguousarray(depth[rows[:, None], cols[None, :]])
+
+
 def image_grid(columns: list[torch.Tensor], rows: int | None = None, pad: int = 2) -> np.ndarray:
     """uint8 HWC grid of ``columns`` (each uint8 [B, 3, H, W]), one row per frame, white padding."""
     rows = min(c.shape[0] for c in columns) if rows is None else rows

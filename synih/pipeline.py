@@ -165,15 +165,16 @@ def nvs_env_settings(cfg: DictConfig) -> dict:
     return out
 
 
-def _beside_demos(cfg: DictConfig, name: str, what: str, build) -> Path:
+def _beside_demos(cfg: DictConfig, name: str, what: str, build, replays: bool = True) -> Path:
     """``data.root/<task>/<name>``, made from the task's demonstrations by ``build(src, path)``
     (which returns the line to print) once, and again when they change: ``<name>.source.json``
-    records which it was made from; jobs sharing ``data.root`` take turns (a lock)."""
+    records which it was made from; jobs sharing ``data.root`` take turns (a lock). A build that
+    ``replays`` the demonstrations' states is refused for a recording."""
     from synih.artifacts import file_lock
     from synih.data.buffer import fingerprint
     from synih.files import write_json
 
-    if cfg.task.get("env_name") is None:
+    if replays and cfg.task.get("env_name") is None:
         raise ValueError(f"{what}: task={cfg.task.name} is a recording, not a simulated task; its demonstrations "
                          "cannot be replayed")
     src = ensure_demos(cfg)
@@ -190,21 +191,26 @@ def _beside_demos(cfg: DictConfig, name: str, what: str, build) -> Path:
 
 
 def reprojected_views(cfg: DictConfig, buffer) -> Path:
-    """The agent views of ``buffer``'s demonstrations reprojected into the in-hand camera (replayed
-    from their states, :func:`synih.data.rerender.render_warps`) at the synthesizer's size, from
-    the agent view at ``nvs.model.av_source_size`` (else the demonstrations' own):
+    """The agent views of ``buffer``'s demonstrations reprojected into the in-hand camera at the
+    synthesizer's size: replayed from their states from the agent view at ``nvs.model.av_source_size``
+    (else the demonstrations' own; :func:`synih.data.rerender.render_warps`), or for a recording
+    from its recorded agent view and depth (:func:`synih.data.rerender.reproject_recorded`):
     ``demos.warp<size>[.from<source>px]`` beside ``demos.hdf5`` (:func:`_beside_demos`)."""
-    from synih.data.rerender import render_warps
+    from synih.data.rerender import render_warps, reproject_recorded
 
     size, source = nvs_configs(cfg)[0].image_size, av_source_size(cfg)
+    recorded = cfg.task.get("env_name") is None
 
     def build(src, path):
         order = {split: buffer.demo_names(split) for split in buffer.splits}
-        done = render_warps(src, path, order, size, source or None, workers=max(1, int(cfg.collect.workers)))
+        if recorded:
+            done = reproject_recorded(src, path, order, size)
+        else:
+            done = render_warps(src, path, order, size, source or None, workers=max(1, int(cfg.collect.workers)))
         return f"[nvs] reprojected {done['frames']} agent views into the in-hand camera in {done['seconds']:.0f} s -> {path}"
 
     return _beside_demos(cfg, f"demos.warp{size}" + (f".from{source}px" if source else ""),
-                         "nvs.model.av_warp: the reprojection", build)
+                         "nvs.model.av_warp: the reprojection", build, replays=not recorded)
 
 
 def rendered_demos(cfg: DictConfig, size: int) -> Path:
@@ -1094,14 +1100,16 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def check_av_warp(cfg: DictConfig) -> None:
-    """``nvs.model.av_warp`` needs the agent view's depth (a simulated task) and an agent view to
-    hide the gripper in or to crop, neither of which the reprojected view is."""
+    """``nvs.model.av_warp`` needs the agent view's depth (rendered for a simulated task, recorded
+    with a recording, where the recorded size is the one there is) and an agent view to hide the
+    gripper in or to crop, neither of which the reprojected view is."""
     if not av_warp(cfg):
         return
     why = None
-    if cfg.task.get("env_name") is None:
-        why = (f"task={cfg.task.name} is a recording, and the agent view's depth is rendered by the simulator; read "
-               "the agent view itself: nvs.model.av_warp=false nvs.model.av_source_size=0")
+    if cfg.task.get("env_name") is None and av_source_size(cfg):
+        why = (f"task={cfg.task.name} is a recording, reprojected from its recorded agent view and depth as they are: "
+               "nvs.model.av_source_size=0 (without a recorded depth, read the agent view itself: "
+               "nvs.model.av_warp=false nvs.model.av_source_size=0)")
     elif float(cfg.nvs.train.get("hide_gripper_prob") or 0.0) > 0:
         why = "nvs.train.hide_gripper_prob > 0 hides the gripper in the agent view, which this synthesizer never reads"
     if why:

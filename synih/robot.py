@@ -55,6 +55,10 @@ class Observation:
         never given to the policy.
     done: the robot (or the task monitor) says the episode is over; the loop stops before acting.
     info: scalar extras to log per step (e.g. ``success``).
+    av_depth: float [H, W] metres along the agent camera's optical axis, registered to
+        ``av_image`` pixel for pixel (an RGB-D camera's depth aligned to its colour image); 0 or
+        non-finite where the sensor has no reading. Needed only by a synthesizer that reads the
+        agent view reprojected into the in-hand camera (``NVSConfig.av_warp``).
     """
 
     av_image: np.ndarray
@@ -66,10 +70,17 @@ class Observation:
     ih_image: np.ndarray | None = None
     done: bool = False
     info: dict[str, float] = field(default_factory=dict)
+    av_depth: np.ndarray | None = None
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
         set_("av_image", _image(self.av_image, "av_image"))
+        if self.av_depth is not None:
+            d = np.asarray(self.av_depth)
+            if d.shape != self.av_image.shape[:2] or d.dtype.kind != "f":
+                raise ValueError(f"Observation.av_depth: expected float [{self.av_image.shape[0]}, "
+                                 f"{self.av_image.shape[1]}] metres (av_image's pixels), got {d.dtype} {tuple(d.shape)}")
+            set_("av_depth", d.astype(np.float32, copy=False))
         if self.ih_image is not None:
             set_("ih_image", _image(self.ih_image, "ih_image"))
         for name, shape in PROPRIO_SHAPES.items():
@@ -123,33 +134,42 @@ class CameraRig:
     T_gripper_ih [4, 4]: hand-eye calibration, the in-hand camera in the gripper frame.
     T_w_av [4, 4]: the (fixed) agent-view camera in the world frame.
     av_fovy: vertical field of view of the agent view in radians (the NVS conditioning).
+    ih_fovy: vertical field of view of the in-hand camera in radians, or None (unknown): needed
+        by a synthesizer that reprojects the agent view into that camera (``NVSConfig.av_warp``).
     """
 
     T_gripper_ih: np.ndarray
     T_w_av: np.ndarray
     av_fovy: float
+    ih_fovy: float | None = None
 
     def __post_init__(self):
         for name in ("T_gripper_ih", "T_w_av"):
             T = np.asarray(getattr(self, name), dtype=np.float64)
             check_se3(T, f"CameraRig.{name}")
             object.__setattr__(self, name, T)
-        if not 0.0 < float(self.av_fovy) < math.pi:
-            raise ValueError(f"CameraRig.av_fovy: expected radians in (0, pi), got {self.av_fovy!r}")
-        object.__setattr__(self, "av_fovy", float(self.av_fovy))
+        for name in ("av_fovy", "ih_fovy"):
+            value = getattr(self, name)
+            if value is None and name == "ih_fovy":
+                continue
+            if not 0.0 < float(value) < math.pi:
+                raise ValueError(f"CameraRig.{name}: expected radians in (0, pi), got {value!r}")
+            object.__setattr__(self, name, float(value))
 
     def T_av_ih(self, T_w_gripper: np.ndarray) -> np.ndarray:
         """T_AV->IH(t) = inv(T_W->AV) @ T_W->gripper(t) @ T_gripper->IH, [..., 4, 4]."""
         return relative_pose_from_gripper(self.T_w_av, np.asarray(T_w_gripper, dtype=np.float64), self.T_gripper_ih)
 
     @classmethod
-    def from_first_frame(cls, T_gripper_ih, T_av_ih_t0, T_w_gripper_t0, av_fovy: float) -> "CameraRig":
+    def from_first_frame(cls, T_gripper_ih, T_av_ih_t0, T_w_gripper_t0, av_fovy: float,
+                         ih_fovy: float | None = None) -> "CameraRig":
         """The paper's chain from one measured frame: T_W->AV = T_W->gripper(t0) @ T_gripper->IH
         @ inv(T_AV->IH(t0)) (use after moving the agent-view camera)."""
-        return cls(T_gripper_ih, calibrate_world_to_av(T_w_gripper_t0, T_gripper_ih, T_av_ih_t0), av_fovy)
+        return cls(T_gripper_ih, calibrate_world_to_av(T_w_gripper_t0, T_gripper_ih, T_av_ih_t0), av_fovy, ih_fovy)
 
     def to_dict(self) -> dict:
-        return {"T_gripper_ih": self.T_gripper_ih.tolist(), "T_w_av": self.T_w_av.tolist(), "av_fovy": self.av_fovy}
+        return {"T_gripper_ih": self.T_gripper_ih.tolist(), "T_w_av": self.T_w_av.tolist(), "av_fovy": self.av_fovy,
+                "ih_fovy": self.ih_fovy}
 
 
 __all__ = ["CameraRig", "Observation", "Robot"]

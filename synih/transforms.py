@@ -10,7 +10,8 @@ obs_horizon, ...]); the frames of all envs and window slots go through the model
 again (a window that overlaps the last query's, or the reset's repeated padding frames).
 ``ReprojectAgentView`` draws the agent view in the in-hand camera by its depth for a synthesizer
 that reads that (``NVSConfig.av_warp``). ``PerturbPose`` (the calibration ablation) perturbs
-T_AV->IH by a fixed-size SE(3) error per episode before those transforms read it. ``SynthesisFactory`` and
+T_AV->IH by a fixed-size SE(3) error per episode before those transforms read it.
+``synthesis_transform`` gives the transform a model needs; ``SynthesisFactory`` and
 ``PoseNoiseFactory`` build them from plain arguments (picklable, for evaluation's workers).
 """
 
@@ -28,7 +29,7 @@ from torchrl.envs.transforms import Compose, ModuleTransform, Transform
 from synih import keys
 from synih.geometry import make_se3
 from synih.images import reproject
-from synih.modules.nvs import NVSModule, frame_signatures, load_nvs
+from synih.modules.nvs import NVSModule, agent_view_key, frame_signatures, load_nvs
 
 
 class SynthesizeInHand(ModuleTransform):
@@ -230,6 +231,18 @@ def synthesis_kwargs(sampler: dict) -> dict:
             "compile": sampler.get("compile", False)}
 
 
+def synthesis_transform(module: NVSModule, device=None) -> tuple[Transform, SynthesizeInHand]:
+    """The env transform that synthesizes the in-hand view with ``module``, and the
+    ``SynthesizeInHand`` inside it (which keeps the synthesis time): for a model that reads the
+    agent view reprojected into the in-hand camera (``NVSConfig.av_warp``), ``Compose(
+    ReprojectAgentView, SynthesizeInHand)``; else the ``SynthesizeInHand`` alone."""
+    synthesize = SynthesizeInHand(module, device=device)
+    config = module.model.config
+    if not config.av_warp:
+        return synthesize, synthesize
+    return Compose(ReprojectAgentView(config.image_size, agent_view_key(config)), synthesize), synthesize
+
+
 class SynthesisFactory:
     """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
     where the batched env's observations arrive); keeps the time spent per synthesized frame.
@@ -248,15 +261,9 @@ class SynthesisFactory:
         if self.sampler.get("name") == "student" and not model.config.name.endswith("_student"):
             raise ValueError(f"nvs.sampler.name=student: {self.nvs_dir} is not a distilled student; build the "
                              "factory from the student's directory (python train.py stage=distill)")
-        # a model trained on a finer agent view reads the env's second render of it
-        av = keys.AV_IMAGE_NVS if model.config.av_source_size else keys.AV_IMAGE
-        module = NVSModule(model, **synthesis_kwargs(self.sampler), out_hw=self.out_hw,
-                           in_keys=(keys.AV_WARP if model.config.av_warp else av, keys.T_AV_IH,
-                                    keys.fovy_key(keys.AGENTVIEW)))
-        transform = SynthesizeInHand(module, device=self.device)
-        self.transforms.append(transform)
-        if model.config.av_warp:
-            return Compose(ReprojectAgentView(model.config.image_size, av), transform)
+        transform, synthesize = synthesis_transform(NVSModule(model, **synthesis_kwargs(self.sampler), out_hw=self.out_hw),
+                                                    self.device)
+        self.transforms.append(synthesize)
         return transform
 
     def ms_per_frame(self) -> float:

@@ -86,6 +86,12 @@ def test_check_config_names_the_bad_key(override, message):
     assert str(err.value).startswith(message), str(err.value)
 
 
+def test_a_recording_is_reprojected_from_its_recorded_depth_at_its_recorded_size():
+    from synih.pipeline import check_config
+
+    check_config(_compose("views=av_synih", "task=strawberry", "nvs.model.av_source_size=0"))
+
+
 ONPOLICY = [
     (["nvs.onpolicy.rounds=-1"], "config nvs.onpolicy.rounds=-1: expected an integer >= 0"),
     (["nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=0"], "config nvs.onpolicy.trials=0: expected an integer >= 1"),
@@ -106,8 +112,8 @@ ONPOLICY = [
 AV_WARP = [
     (["nvs.train.hide_gripper_prob=0.5"],
      "config nvs.model.av_warp=true: nvs.train.hide_gripper_prob > 0"),
-    (["task=strawberry"],
-     "config nvs.model.av_warp=true: task=strawberry is a recording"),
+    (["task=strawberry"],  # a recording has no finer render: it is reprojected at its recorded size
+     "config nvs.model.av_warp=true: task=strawberry is a recording, reprojected from its recorded agent view"),
     (["nvs.model.av_crop=0.36"], "NVSConfig 'small': av_warp with av_crop=0.36"),
 ]
 

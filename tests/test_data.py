@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from synih import keys
 from synih.data import schema
@@ -621,6 +622,76 @@ def test_reprojected_agent_view_replays_the_demonstrations_into_the_in_hand_came
     render_warps(demos, tmp_path / "swapped", swapped, size=16, workers=0, progress=False)
     with pytest.raises(ValueError, match="camera poses differ.*not this buffer's demonstrations"):
         ReprojectedAgentView(buffer, tmp_path / "swapped")
+
+
+def test_a_recording_with_its_depth_is_reprojected_as_the_replay_reprojects_it(demos, buffer, tmp_path):
+    """``obs/agentview_depth`` (an RGB-D agent camera's, in metres) is part of the schema where
+    recorded: the file validates and its reprojection, read from the file alone, is the one the
+    simulator's replay gives; a file without it, or with it at another size, is refused in one line."""
+    import dataclasses
+
+    from synih.data.collect import env_config_from_env_args
+    from synih.data.rerender import render_warps, reproject_recorded
+    from synih.envs import make_env
+
+    with open_dataset(demos) as src:
+        env_args, valid = src.env_args, set(src.mask("valid"))
+        episodes = {n: src.episode(n) for n in src.demos}
+    config = dataclasses.replace(env_config_from_env_args(env_args, SIZE), render_cameras=(keys.AGENTVIEW,), nvs_depth=True)
+    env = make_env(config)
+    try:
+        for name, ep in episodes.items():  # what the camera measured at each frame, as a recording holds it
+            depth = torch.stack([env.reset_to_state(s, model_file=ep.model_file if t == 0 else None).get(keys.AV_DEPTH)
+                                 for t, s in enumerate(ep.states)])
+            ep.obs[schema.DEPTH_FIELD.name] = depth.movedim(-3, -1).numpy()
+    finally:
+        env.close()
+    recorded = tmp_path / "recorded.hdf5"
+    with DemoWriter(recorded, env_args) as writer:
+        for name, ep in episodes.items():
+            writer.add(ep, name=name, split="valid" if name in valid else "train")
+    validate_dataset(recorded)
+    with h5py.File(recorded, "r") as f:
+        assert f["data/demo_0/obs/agentview_depth"].shape == (len(episodes["demo_0"]), SIZE, SIZE, 1)
+
+    order = {split: buffer.demo_names(split) for split in buffer.splits}
+    reproject_recorded(recorded, tmp_path / "from_file", order, size=16, progress=False)
+    render_warps(demos, tmp_path / "replayed", order, size=16, workers=0, progress=False)
+    for split in order:
+        a, b = (TensorDict.load_memmap(tmp_path / d / split).get(keys.AV_WARP) for d in ("from_file", "replayed"))
+        assert a.shape == b.shape and (a.sum(1) > 0).float().mean() > 0.3
+        assert (a != b).any(1).float().mean() < 0.01  # a pixel may fall the other side of an edge: float32 poses
+
+    with pytest.raises(ValueError, match="demo_0 has no obs/agentview_depth") as err:
+        reproject_recorded(demos, tmp_path / "none", order, size=16, progress=False)
+    assert "\n" not in str(err.value) and not (tmp_path / "none").exists()
+    wrong = tmp_path / "wrong.hdf5"
+    shutil.copy(recorded, wrong)
+    with h5py.File(wrong, "r+") as f:
+        del f["data/demo_1/obs/agentview_depth"]
+        f["data/demo_1"].create_dataset("obs/agentview_depth", data=np.ones((len(episodes["demo_1"]), 8, 8, 1), np.float32))
+    with pytest.raises(DatasetError, match="demo_1/obs/agentview_depth: depth size \\(8, 8\\).*registered"):
+        validate_dataset(wrong)
+
+    # A recorded task's synthesizer trains on these reprojections (no simulator to replay).
+    from hydra import compose, initialize_config_dir
+
+    from synih.pipeline import nvs_buffer, nvs_configs
+
+    root = tmp_path / "data"
+    (root / "strawberry").mkdir(parents=True)
+    shutil.copy(recorded, root / "strawberry" / "demos.hdf5")
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["task=strawberry", "views=av_synih", "profile=smoke",
+                                                       "nvs.model.av_source_size=0", f"data.root={root}"])
+    size = nvs_configs(cfg)[0].image_size
+    view, _ = nvs_buffer(cfg)
+    assert (root / "strawberry" / f"demos.warp{size}").is_dir()
+    expected = reproject_recorded(recorded, tmp_path / f"at{size}", order, size=size, progress=False)
+    assert expected["frames"] == sum(view.frames(split).batch_size[0] for split in order)
+    for split in order:
+        assert torch.equal(view.frames(split).get(keys.AV_IMAGE),
+                           TensorDict.load_memmap(tmp_path / f"at{size}" / split).get(keys.AV_WARP))
 
 
 def test_extra_frames_join_training_only_and_must_match_the_buffer(buffer):

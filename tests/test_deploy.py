@@ -255,6 +255,87 @@ def test_av_only_loop_sleeps_each_step_and_stops_cleanly_on_ctrl_c(tmp_path, mod
     np.testing.assert_allclose(logged, rollout.get(keys.ACTION_CHUNK).reshape(-1, 7)[:6].numpy(), atol=1e-5)
 
 
+def reprojecting_nvs_model() -> NVSModel:
+    """A tiny synthesizer that reads the agent view at 2x the policy's size reprojected into the
+    in-hand camera by its depth (the default synthesizer's inputs)."""
+    torch.manual_seed(0)
+    return NVSModel(NVSConfig.preset(
+        "small", image_size=16, unet_channels=(32, 64), unet_attention=(False, True), unet_heads=2,
+        clip_image_size=16, clip_patch_size=8, clip_width=32, clip_layers=1, clip_heads=2, clip_mlp_dim=64, embed_dim=32,
+        prediction_type="sample", num_inference_steps=1, av_warp=True, av_source_size=2 * SIZE,
+    ))  # fmt: skip
+
+
+def rgbd_sim_robot() -> SimRobot:
+    config = EnvConfig(env_name="Lift", image_size=SIZE, nvs_image_size=2 * SIZE, nvs_depth=True, horizon=200, seed=0)
+    return SimRobot(config, seed=5)
+
+
+class NoDepth(FailingRobot):
+    """An RGB-only agent camera: the observations lack ``av_depth``."""
+
+    def observe(self):
+        return dataclasses.replace(super().observe(), av_depth=None)
+
+
+def test_loop_synthesizes_from_the_agent_view_reprojected_by_its_depth(tmp_path, models):
+    from synih.envs import RobotEnv
+    from synih.transforms import ReprojectAgentView
+
+    policy, _ = models
+    model = reprojecting_nvs_model()
+    nvs = lambda **kw: NVSModule(model, num_steps=1, seed=0, **kw)  # noqa: E731
+    robot = rgbd_sim_robot()
+    assert robot.observe().av_image.shape == (2 * SIZE, 2 * SIZE, 3)  # one image, at the finest size read
+    assert robot.observe().av_depth.shape == (2 * SIZE, 2 * SIZE)
+    loop = DeployLoop(robot, policy, robot.rig, tmp_path / "warp", nvs(out_hw=(SIZE, SIZE)), rate_hz=None)
+    assert loop.nvs.in_keys[0] == keys.AV_WARP
+    summary = loop.run(6)
+    assert summary.steps == 6 and summary.queries == 2 and summary.synthesized > 0
+
+    # The first query's frame is the synthesis of the reset observation's reprojected agent view,
+    # as the evaluation's env computes it (the same robot, seed and calibration chain).
+    twin = rgbd_sim_robot()
+    base = RobotEnv(twin, twin.rig, (SIZE, SIZE), nvs_image_size=2 * SIZE, depth=True)
+    try:
+        first = ReprojectAgentView(16, keys.AV_IMAGE_NVS)(base.reset())
+    finally:
+        base.close()
+    assert first[keys.AV_WARP].shape == (3, 16, 16) and (first[keys.AV_WARP].sum(0) > 0).float().mean() > 0.3
+    expected = nvs(out_hw=(SIZE, SIZE))(first[None])[keys.IH_IMAGE][0].permute(1, 2, 0).numpy()
+    rows = list(replay(tmp_path / "warp"))
+    assert rows[0]["synth/valid"] and np.array_equal(rows[0]["synth/robot0_eye_in_hand_image"], expected)
+    assert rows[0]["obs/agentview_image"].shape == (SIZE, SIZE, 3)  # the policy's view, resized from the camera's
+
+    # Wiring errors name the fix, before anything is opened: the module must read the warp at the
+    # policy's output size, the rig must know the in-hand camera, the camera must give depth.
+    other = rgbd_sim_robot()
+    try:
+        for kw, rig, match in [
+            (dict(out_hw=(SIZE, SIZE), in_keys=(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))), other.rig,
+             "without in_keys"),
+            ({}, other.rig, "out_hw=None"),
+            (dict(out_hw=(SIZE, SIZE)), dataclasses.replace(other.rig, ih_fovy=None), "rig.ih_fovy is None"),
+        ]:
+            with pytest.raises(ValueError, match=match) as err:
+                DeployLoop(other, policy, rig, tmp_path / "x", nvs(**kw), rate_hz=None)
+            assert "\n" not in str(err.value)
+        assert not (tmp_path / "x").exists()
+    finally:
+        other.close()
+    rgb_only = NoDepth(rgbd_sim_robot())
+    with pytest.raises(ValueError, match="gave no av_depth"):
+        DeployLoop(rgb_only, policy, rgb_only.robot.rig, tmp_path / "rgb", nvs(out_hw=(SIZE, SIZE)), rate_hz=None).run(4)
+    assert rgb_only.closes == 1
+
+    # The CLI builds the same stack from saved models: an RGB-D simulated camera for this synthesizer.
+    save_checkpoint(tmp_path / "policy", policy, policy.config.to_dict())
+    save_nvs(tmp_path / "nvs", model)
+    args = ["run", "--policy", str(tmp_path / "policy"), "--nvs", str(tmp_path / "nvs"), "--robot", "sim",
+            "--task", "Lift", "--steps", "4", "--log", str(tmp_path / "cli"), "--rate", "0"]
+    assert main(args) == 0 and summarize_log(tmp_path / "cli")["synthesized"] > 0
+
+
 def test_cli_run_on_the_sim_robot(tmp_path, models, capsys):
     policy, nvs_model = models
     save_checkpoint(tmp_path / "policy", policy, policy.config.to_dict())

@@ -3,11 +3,12 @@ reprojection into another camera."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
 from synih.geometry import project_point
-from synih.images import crop_around_point, hide_squares, reproject
+from synih.images import crop_around_point, hide_squares, reproject, resize_depth
 
 
 def test_hide_squares_fills_exactly_the_square_around_each_centre_of_the_chosen_frames():
@@ -119,3 +120,11 @@ def test_reproject_keeps_the_nearest_point_and_drops_what_is_behind_the_camera()
     assert out[1].eq(0).all()
     with pytest.raises(ValueError, match="depth must be"):
         reproject(img, depth[:, :, :4], fov, T, fov, 8)
+
+
+def test_resize_depth_takes_the_reading_at_each_pixel_centre():
+    depth = np.arange(16, dtype=np.float64).reshape(4, 4)
+    np.testing.assert_array_equal(resize_depth(depth, (2, 2)), [[5, 7], [13, 15]])  # no average across an edge
+    up = resize_depth(depth, (8, 8))
+    assert up.dtype == np.float32 and up.shape == (8, 8) and np.array_equal(up[::2, ::2], depth)
+    np.testing.assert_array_equal(resize_depth(depth, (4, 4)), depth)

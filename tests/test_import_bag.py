@@ -45,7 +45,14 @@ def matrix_to_quat(R):
     return Rotation.from_matrix(R).as_quat()
 
 
-def write_bag(path, av_t, ih_t, pose_t, ros1=False):
+def depth_mm(k, hw=(24, 32)):
+    """The agent camera's depth at frame k in millimetres: a ramp along x, a hole (0) at (1, 1)."""
+    d = 500 + 10 * k + np.arange(hw[1])[None, :].repeat(hw[0], 0)
+    d[1, 1] = 0
+    return d
+
+
+def write_bag(path, av_t, ih_t, pose_t, ros1=False, depth: tuple[str, tuple[int, int]] | None = None):
     ts = get_typestore(Stores.ROS2_HUMBLE)
     T = ts.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
@@ -58,6 +65,13 @@ def write_bag(path, av_t, ih_t, pose_t, ros1=False):
         px = px[..., ::-1] if enc == "bgr8" else px
         return T["sensor_msgs/msg/Image"](header=header(t), height=hw[0], width=hw[1], encoding=enc, is_bigendian=0,
                                           step=3 * hw[1], data=np.ascontiguousarray(px).ravel())
+
+    def depth_image(t, k, enc, hw):
+        d = depth_mm(k, hw)
+        px = d.astype(">u2") if enc == "16UC1" else (d * 1e-3).astype("<f4")  # big-endian millimetres, or metres
+        return T["sensor_msgs/msg/Image"](header=header(t), height=hw[0], width=hw[1], encoding=enc,
+                                          is_bigendian=int(enc == "16UC1"), step=px.dtype.itemsize * hw[1],
+                                          data=np.ascontiguousarray(px).view(np.uint8).ravel())
 
     def info(t, K, hw):
         roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
@@ -80,6 +94,8 @@ def write_bag(path, av_t, ih_t, pose_t, ros1=False):
     for k, t in enumerate(av_t):
         msgs.append(("/agentview/image_raw", "sensor_msgs/msg/Image", t, image(t, k, (24, 32), "rgb8", (10 * k, 50, 200))))
         msgs.append(("/gripper/joint_states", "sensor_msgs/msg/JointState", t, joints(t, 0.04 - 0.003 * k)))
+        if depth is not None:
+            msgs.append(("/agentview/depth", "sensor_msgs/msg/Image", t, depth_image(t, k, *depth)))
     for k, t in ih_t.items():
         msgs.append(("/in_hand/image_raw", "sensor_msgs/msg/Image", t, image(t, k, (30, 40), "bgr8", (10 * k, 60, 100))))
     for k, t in enumerate(pose_t):
@@ -160,6 +176,34 @@ def test_import_bag_calibration_chain_and_sync(tmp_path, stamps, ros1, capsys):
         qpos = g["obs/robot0_gripper_qpos"][()]
         np.testing.assert_allclose(qpos[:, 0], [0.04 - 0.003 * k for k in kept], atol=1e-6)
         np.testing.assert_allclose(qpos[:, 1], -qpos[:, 0])
+
+
+@pytest.mark.parametrize("encoding", ["16UC1", "32FC1"])
+def test_import_bag_stores_the_agent_cameras_depth_in_metres(tmp_path, stamps, encoding):
+    """The agent camera's depth (millimetres big-endian, or metres) is stored in metres beside its
+    image, resized by nearest neighbour (each pixel the reading at its centre; a hole stays 0)."""
+    av_t, ih_t, pose_t = stamps
+    write_bag(tmp_path / "bag", av_t, ih_t, pose_t, depth=(encoding, (24, 32)))
+    calib = write_calib(tmp_path / "calib.json", expected_T_av_ih(0))
+    out = tmp_path / "demos.hdf5"
+    assert main([str(tmp_path / "bag"), "--calib", str(calib), "--out", str(out), "--size", str(SIZE[0]), str(SIZE[1]),
+                 "--av-depth-topic", "/agentview/depth"]) == 0
+    validate_dataset(out)
+    kept = [k for k in range(N_FRAMES) if k not in GAP]
+    with h5py.File(out, "r") as f:
+        depth = f["data/demo_0/obs/agentview_depth"][()]
+    assert depth.shape == (len(kept), *SIZE, 1) and depth.dtype == np.float32
+    expected = np.stack([depth_mm(k)[1::2, 1::2] for k in kept]) * 1e-3  # 24x32 -> 12x16: the centre readings
+    np.testing.assert_allclose(depth[..., 0], expected, rtol=1e-6)
+    assert (depth[:, 0, 0] == 0).all()  # the hole: no reading, not an average with its neighbours
+
+    write_bag(tmp_path / "other", av_t, ih_t, pose_t, depth=(encoding, (12, 16)))
+    with pytest.raises(ValueError, match="depth 12x16, but the agent view is 24x32; expected the depth registered") as e:
+        import_bags([tmp_path / "other"], calib, tmp_path / "x.hdf5",
+                    ImportConfig(Topics(av_depth="/agentview/depth"), size=SIZE))
+    assert "\n" not in str(e.value) and not (tmp_path / "x.hdf5").exists()
+    with pytest.raises(ValueError, match="depth encoding 'rgb8'"):
+        import_bags([tmp_path / "bag"], calib, tmp_path / "x.hdf5", ImportConfig(Topics(av_depth="/agentview/image_raw"), size=SIZE))
 
 
 def test_tight_tolerance_drops_everything_with_clear_error(tmp_path, stamps):

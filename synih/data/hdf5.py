@@ -187,7 +187,7 @@ class DemoWriter:
         for path, x in arrays.items():
             f = schema.FIELD_BY_NAME.get(path)
             x = np.asarray(x, dtype=f.dtype if f else None)
-            if f is not None and f.kind == "image":
+            if f is not None and f.kind in ("image", "depth"):  # read a frame at a time
                 grp.create_dataset(path, data=x, chunks=(1,) + x.shape[1:], compression=self.compression,
                                    compression_opts=self.compression_opts)
             else:

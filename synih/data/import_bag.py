@@ -4,8 +4,10 @@ into our demonstration schema (:mod:`synih.data.schema`), one demo per bag.
 Read per bag: the agent-view and in-hand images (sensor_msgs/Image, rgb8 or bgr8), their
 camera_info topics (K -> intrinsics, first message), the gripper pose (geometry_msgs/PoseStamped,
 T_W->gripper in the robot's world/base frame) and optionally the gripper state
-(sensor_msgs/JointState). Every agent-view frame is matched by header timestamp to the nearest
-message of the other topics; a frame whose nearest in-hand image, pose or joint state is more than
+(sensor_msgs/JointState), and optionally the agent camera's depth registered to its colour image
+(sensor_msgs/Image, 16UC1 millimetres or 32FC1 metres, e.g. a RealSense's aligned depth; stored in
+metres, 0 where there is no reading, resized by nearest neighbour). Every agent-view frame is
+matched by header timestamp to the nearest message of the other topics; a frame whose nearest in-hand image, pose or joint state is more than
 ``tolerance_ms`` away is dropped (counted per topic in the report).
 
 Calibration chain (:mod:`synih.data.calibration`, :mod:`synih.geometry`): T_W->AV =
@@ -41,14 +43,16 @@ from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
 from synih.data.real_episode import check_import_settings, print_import_summary, real_episode, world_to_av_of
 from synih.geometry import make_se3, quat_xyzw_to_matrix
-from synih.images import resize_image
+from synih.images import resize_depth, resize_image
 
 ENCODINGS = ("rgb8", "bgr8")
+DEPTH_ENCODINGS = {"16UC1": (np.uint16, 1e-3), "32FC1": (np.float32, 1.0)}  # dtype, metres per unit
 
 
 @dataclass(frozen=True)
 class Topics:
-    """Topic names; ``joints=None`` (or "") imports without gripper state."""
+    """Topic names; ``joints=None`` (or "") imports without gripper state, ``av_depth=None``
+    without the agent camera's depth."""
 
     av_image: str = "/agentview/image_raw"
     ih_image: str = "/in_hand/image_raw"
@@ -56,6 +60,7 @@ class Topics:
     ih_info: str = "/in_hand/camera_info"
     pose: str = "/gripper/pose"
     joints: str | None = "/gripper/joint_states"
+    av_depth: str | None = None
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,22 @@ def image_to_rgb(msg, where: str) -> np.ndarray:
         raise ValueError(f"{where}: image data {data.size} bytes, expected {h} rows of step {step} >= {3 * w}")
     img = data[: h * step].reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
     return np.array(img[..., ::-1] if msg.encoding == "bgr8" else img)  # a writable copy
+
+
+def depth_to_metres(msg, where: str) -> np.ndarray:
+    """sensor_msgs/Image depth (16UC1 mm | 32FC1 m, either byte order, any row step) -> [H, W]
+    float32 metres, 0 where the camera has no reading (0 or non-finite)."""
+    if msg.encoding not in DEPTH_ENCODINGS:
+        raise ValueError(f"{where}: depth encoding {msg.encoding!r}, expected one of {sorted(DEPTH_ENCODINGS)}")
+    dtype, scale = DEPTH_ENCODINGS[msg.encoding]
+    dtype = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step < dtype.itemsize * w or data.size < h * step:
+        raise ValueError(f"{where}: depth data {data.size} bytes, expected {h} rows of step {step} >= {dtype.itemsize * w}")
+    rows = data[: h * step].reshape(h, step)[:, : dtype.itemsize * w]
+    depth = np.ascontiguousarray(rows).view(dtype).reshape(h, w).astype(np.float32) * np.float32(scale)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
 
 
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
@@ -143,6 +164,8 @@ def read_bag(path, cfg: ImportConfig) -> dict:
     roles = {"av_image": t.av_image, "ih_image": t.ih_image, "av_info": t.av_info, "ih_info": t.ih_info, "pose": t.pose}
     if t.joints:
         roles["joints"] = t.joints
+    if t.av_depth:
+        roles["av_depth"] = t.av_depth
     got: dict[str, list] = {r: [] for r in roles}
     src_hw: dict[str, tuple[int, int]] = {}
     try:
@@ -167,6 +190,12 @@ def read_bag(path, cfg: ImportConfig) -> dict:
                     if got[role]:
                         continue
                     value = _camera_info_K(msg, where)
+                elif role == "av_depth":
+                    depth = depth_to_metres(msg, where)
+                    hw = src_hw.setdefault("depth", depth.shape)
+                    if depth.shape != hw:
+                        raise ValueError(f"{where}: depth {depth.shape[0]}x{depth.shape[1]}, earlier ones are {hw[0]}x{hw[1]}")
+                    value = resize_depth(depth, cfg.size)
                 elif role == "pose":
                     value = _pose_matrix(msg)
                 else:
@@ -182,6 +211,10 @@ def read_bag(path, cfg: ImportConfig) -> dict:
         out[role] = (np.array([s for s, _ in items], dtype=np.int64), [v for _, v in items])
     for cam in ("av", "ih"):
         out[f"{cam}_K"] = out.pop(f"{cam}_info")[1][0]
+    if "depth" in src_hw and src_hw["depth"] != src_hw["av"]:
+        d, a = src_hw["depth"], src_hw["av"]
+        raise ValueError(f"{path}: {t.av_depth}: depth {d[0]}x{d[1]}, but the agent view is {a[0]}x{a[1]}; expected the "
+                         "depth registered to the colour image (e.g. a RealSense's aligned_depth_to_color topic)")
     out["src_hw"] = src_hw
     return out
 
@@ -224,23 +257,24 @@ def build_episode(data: dict, calib: Calibration, cfg: ImportConfig, T_w_av: np.
 
     Returns (episode, report, T_w_av); T_w_av is computed from the first kept frame when not given."""
     av_stamps = data["av_image"][0]
-    others = {r: data[r][0] for r in ("ih_image", "pose", "joints") if r in data}
+    others = {r: data[r][0] for r in ("ih_image", "pose", "joints", "av_depth") if r in data}
     keep, idx, dropped = synchronize(av_stamps, others, cfg.tolerance_ms)
     frames = np.flatnonzero(keep)
     report = {"source": source, "frames": int(len(av_stamps)), "kept": int(len(frames)),
               "dropped": int(len(av_stamps) - len(frames)), "dropped_by_topic": dropped}
     if len(frames) < 2:
         raise ValueError(f"{source}: {len(frames)} of {len(av_stamps)} agent-view frames have an in-hand image, pose"
-                         f" (and joint state) within {cfg.tolerance_ms} ms; expected at least 2 (dropped per topic: {dropped})")
+                         f" (and joint state, depth) within {cfg.tolerance_ms} ms; expected at least 2 (dropped per topic: {dropped})")
     T_w_g = np.stack([data["pose"][1][i] for i in idx["pose"][frames]])
     av_img = np.stack([data["av_image"][1][i] for i in frames])
     ih_img = np.stack([data["ih_image"][1][i] for i in idx["ih_image"][frames]])
     K_av = _intrinsic_for(data["av_K"], data["src_hw"]["av"], cfg.size, f"{source}: {cfg.topics.av_info}")
     K_ih = _intrinsic_for(data["ih_K"], data["src_hw"]["ih"], cfg.size, f"{source}: {cfg.topics.ih_info}")
     qpos = np.stack([data["joints"][1][i] for i in idx["joints"][frames]]) if "joints" in data else None
+    depth = np.stack([data["av_depth"][1][i] for i in idx["av_depth"][frames]]) if "av_depth" in data else None
     attrs = {"source_bag": source, "stamps_ns": av_stamps[frames], "dropped_frames": report["dropped"]}
     ep, T_w_av = real_episode(av_img, ih_img, T_w_g, qpos, K_av, K_ih, calib, T_w_av, cfg.pos_scale, source,
-                              list(range(len(frames))), attrs)
+                              list(range(len(frames))), attrs, av_depth=depth)
     return ep, report, T_w_av
 
 
@@ -278,12 +312,15 @@ def main(argv=None) -> int:
     p.add_argument("--ih-info-topic", default=dt.ih_info)
     p.add_argument("--pose-topic", default=dt.pose)
     p.add_argument("--joints-topic", default=dt.joints, help='JointState topic of the gripper; "" for none')
+    p.add_argument("--av-depth-topic", default=None, help="depth of the agent camera registered to its colour image "
+                   "(16UC1 mm or 32FC1 m), for a synthesizer that reprojects the agent view; default: none")
     p.add_argument("--gripper-joints", nargs="*", default=[])
     p.add_argument("--pos-scale", type=float, default=d.pos_scale)
     p.add_argument("--env-name", default=d.env_name)
     p.add_argument("--extend", action="store_true", help="append to an existing --out")
     a = p.parse_args(argv)
-    topics = Topics(a.av_topic, a.ih_topic, a.av_info_topic, a.ih_info_topic, a.pose_topic, a.joints_topic or None)
+    topics = Topics(a.av_topic, a.ih_topic, a.av_info_topic, a.ih_info_topic, a.pose_topic, a.joints_topic or None,
+                    a.av_depth_topic or None)
     try:
         cfg = ImportConfig(topics, tuple(a.size), a.tolerance_ms, a.pos_scale, tuple(a.gripper_joints), a.env_name)
         reports = import_bags(a.bags, a.calib, a.out, cfg, extend=a.extend)

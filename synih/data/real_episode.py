@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from synih.data import schema
 from synih.data.calibration import Calibration
 from synih.data.hdf5 import Episode
 from synih.geometry import calibrate_world_to_av, matrix_to_quat_xyzw, relative_pose_from_gripper
@@ -53,9 +54,11 @@ def check_same_camera(T_file: np.ndarray, T_new: np.ndarray, out, where: str, to
 
 def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray, qpos: np.ndarray | None,
                  K_av: np.ndarray, K_ih: np.ndarray, calib: Calibration, T_w_av: np.ndarray | None,
-                 pos_scale: float, source: str, frame_labels, attrs: dict) -> tuple[Episode, np.ndarray]:
+                 pos_scale: float, source: str, frame_labels, attrs: dict,
+                 av_depth: np.ndarray | None = None) -> tuple[Episode, np.ndarray]:
     """(Episode, T_w_av) from N kept frames: images uint8 [N, H, W, 3], T_w_g [N, 4, 4], gripper
-    joint positions ``qpos`` [N, k] (None: unknown, zeros), intrinsics [3, 3] at the image size.
+    joint positions ``qpos`` [N, k] (None: unknown, zeros), intrinsics [3, 3] at the image size,
+    the agent view's depth [N, H, W] metres registered to it (None: not recorded).
     ``frame_labels[i]`` names frame i in the error raised when the gripper moves more than one
     action unit (``pos_scale`` m) in a step."""
     n = len(T_w_g)
@@ -89,6 +92,8 @@ def real_episode(av_images: np.ndarray, ih_images: np.ndarray, T_w_g: np.ndarray
         "obs/agentview_intrinsic": np.broadcast_to(K_av, (n, 3, 3)).copy(),
         "obs/robot0_eye_in_hand_intrinsic": np.broadcast_to(K_ih, (n, 3, 3)).copy(),
     }
+    if av_depth is not None:
+        obs[schema.DEPTH_FIELD.name] = np.asarray(av_depth, dtype=np.float32)[..., None]
     ep = Episode(actions=actions, states=np.concatenate([pos, quat], -1), rewards=rewards, dones=dones, obs=obs,
                  model_file="", attrs=attrs)
     return ep, T_w_av

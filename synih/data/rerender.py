@@ -1,5 +1,6 @@
 """Re-render a demonstration file from its ``states`` into our schema (images + camera poses), or
-into the agent view reprojected into the in-hand camera (:func:`render_warps`).
+into the agent view reprojected into the in-hand camera (:func:`render_warps`; for a recording
+with its agent camera's depth, :func:`reproject_recorded` does the same without a replay).
 
 For robomimic files that carry ``states`` and ``model_file`` but no images (the public
 ``low_dim`` files) or for re-rendering our own files at another resolution. Like robomimic's
@@ -123,18 +124,13 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
     the states in ``workers`` spawned processes (0: this one); written to a temporary directory and
     renamed. Returns {"frames", "seconds"}."""
     import dataclasses
-    import os
-    import shutil
 
     from tqdm.auto import tqdm
 
-    from synih.files import temp_name
-
     out = Path(out_dir)
-    with open_dataset(src_path, require_rendered=False) as src:
-        env_args = src.env_args
-        image_hw = src.image_hw
-    config = env_config_from_env_args(env_args, int(image_hw[0]) if image_hw else 84)
+    with open_dataset(src_path) as src:  # its agent views give the size the policy reads
+        env_args, image_hw = src.env_args, src.image_hw
+    config = env_config_from_env_args(env_args, int(image_hw[0]))
     config = dataclasses.replace(config, render_cameras=(keys.AGENTVIEW,), nvs_depth=True,
                                  nvs_image_size=int(source_size) if source_size else None)
     names = [n for split in order.values() for n in split]
@@ -152,6 +148,44 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
     finally:
         pool.terminate()
         pool.join()
+    _write_splits(done, order, out)
+    return {"frames": sum(len(f) for f in done.values()), "seconds": time.perf_counter() - t0}
+
+
+def reproject_recorded(src_path, out_dir, order: dict[str, list[str]], size: int, progress: bool = True) -> dict:
+    """:func:`render_warps` for a recording: the same ``out_dir`` layout, reprojected from the
+    recorded agent view and its recorded depth (``obs/agentview_depth``, an RGB-D camera's) instead
+    of a replay. Raises a one-line ValueError naming the file when it has no depth."""
+    from tqdm.auto import tqdm
+
+    from synih.transforms import ReprojectAgentView
+
+    t0, done = time.perf_counter(), {}
+    reproject = ReprojectAgentView(int(size), keys.AV_IMAGE)
+    with open_dataset(src_path) as src:
+        names = [n for split in order.values() for n in split]
+        for name in tqdm(names, desc="reproject", unit="demo", disable=not progress):
+            ep = src.episode(name, fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD))
+            if schema.DEPTH_FIELD.name not in ep.obs:
+                raise ValueError(f"{src_path}: {name} has no {schema.DEPTH_FIELD.name}, the agent view's depth that the "
+                                 "reprojection reads (import the recording with its RGB-D agent camera's depth)")
+            frames = schema.obs_to_tensordict(ep.obs, [len(ep)])
+            depth = torch.from_numpy(np.asarray(ep.obs[schema.DEPTH_FIELD.name], dtype=np.float32)).movedim(-1, -3)
+            frames.set(keys.AV_DEPTH, depth)
+            done[name] = reproject(frames).select(keys.AV_WARP, keys.T_AV_IH)
+    _write_splits(done, order, Path(out_dir))
+    return {"frames": sum(len(f) for f in done.values()), "seconds": time.perf_counter() - t0}
+
+
+def _write_splits(done: dict, order: dict[str, list[str]], out: Path) -> None:
+    """Per split of ``order``, the frames of ``done`` ({demo: TensorDict [T]}) concatenated in
+    that order as one memmap TensorDict ``out/<split>``; written to a temporary directory and
+    renamed over ``out``."""
+    import os
+    import shutil
+
+    from synih.files import temp_name
+
     tmp = temp_name(out, suffix="")
     try:
         for split, split_names in order.items():
@@ -161,4 +195,3 @@ def render_warps(src_path, out_dir, order: dict[str, list[str]], size: int, sour
         os.replace(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return {"frames": sum(len(f) for f in done.values()), "seconds": time.perf_counter() - t0}

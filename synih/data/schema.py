@@ -12,6 +12,8 @@ Layout (robomimic's, plus per-frame camera poses; see the README, "Demonstration
         obs/robot0_eef_pos (N,3), robot0_eef_quat (N,4, xyzw), robot0_gripper_qpos (N,2)
         obs/<camera>_extrinsic (N, 4, 4) camera-to-world, OpenCV axes
         obs/<camera>_intrinsic (N, 3, 3)
+        obs/agentview_depth (N, H, W, 1) float32 metres, optional: an RGB-D agent camera's depth
+                               registered to its colour image, 0 where it has no reading
     mask/train, mask/valid     byte-string arrays of demo names
 
 In tensordicts images are CHW (``keys.AV_IMAGE``...); in the file they are HWC as robomimic
@@ -73,6 +75,10 @@ CAMERA_FIELDS = tuple(
     )
 )
 OBS_FIELDS = IMAGE_FIELDS + PROPRIO_FIELDS + CAMERA_FIELDS
+# Optional: a recording from an RGB-D agent camera (robomimic's <camera>_depth, in metres). What a
+# synthesizer reading the agent view reprojected into the in-hand camera needs from a recording;
+# a simulated task renders it instead.
+DEPTH_FIELD = _f(f"obs/{keys.AGENTVIEW}_depth", keys.AV_DEPTH, (None, None, 1), np.float32, "depth")
 DEMO_FIELDS = (
     _f("actions", keys.ACTION, (None,), np.float64, "demo"),
     _f("states", None, (None,), np.float64, "demo"),
@@ -81,7 +87,7 @@ DEMO_FIELDS = (
 )
 ALL_FIELDS = DEMO_FIELDS + OBS_FIELDS
 RENDERED_FIELDS = IMAGE_FIELDS + CAMERA_FIELDS  # what re-rendering adds to a low_dim file
-FIELD_BY_NAME = {f.name: f for f in ALL_FIELDS}
+FIELD_BY_NAME = {f.name: f for f in (*ALL_FIELDS, DEPTH_FIELD)}
 
 
 def demo_name(index: int) -> str:

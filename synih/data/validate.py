@@ -3,9 +3,10 @@ naming the file, the demo and the key, instead of a shape error deep inside trai
 
 Checks keys, per-frame shapes, dtypes, one N per demo, unique demo numbers, actions in [-1, 1],
 finite values, SE(3) camera poses with orthonormal rotations, pinhole intrinsics, masks naming
-existing demos with disjoint train / valid splits, and
-that every image dataset can be read to its last frame (catches truncated files). Images are not
-read whole: a big file validates in the time it takes to read its low-dimensional arrays.
+existing demos with disjoint train / valid splits, the optional agent-view depth (float, the agent
+view's size; a reading <= 0 or non-finite counts as none), and that every image and depth dataset
+can be read to its last frame (catches truncated files). Images and depth are not read whole: a
+big file validates in the time it takes to read its low-dimensional arrays.
 """
 
 from __future__ import annotations
@@ -81,6 +82,18 @@ def _check_field(grp: h5py.Group, field: schema.Field, n: int, path, where: str,
     if shape[0] != n:
         raise dataset_error(path, where, f"{shape[0]} frames, but num_samples = {n}")
     kind = ds.dtype.kind
+    if field.kind == "depth":
+        hw, ref = tuple(shape[1:3]), image_hw.get("hw")
+        if ds.dtype.kind != "f":
+            raise dataset_error(path, where, f"dtype {ds.dtype}, expected float metres")
+        if ref is not None and ref[0] != hw:
+            raise dataset_error(path, where, f"depth size {hw}, but {ref[1]} has {ref[0]}: expected the depth "
+                                "registered to the agent view, pixel for pixel")
+        try:
+            ds[n - 1]  # not read whole (an image's size per frame): the last frame readable -> not truncated
+        except (OSError, RuntimeError) as e:
+            raise dataset_error(path, where, f"last frame unreadable ({str(e).splitlines()[0]}); the file is corrupt or truncated")
+        return None
     if field.kind == "image":
         if ds.dtype != np.uint8:
             raise dataset_error(path, where, f"dtype {ds.dtype}, expected uint8")
@@ -150,7 +163,7 @@ def validate_file(f: h5py.File, path, require_rendered: bool = True) -> dict:
         mf = grp.attrs.get("model_file")
         if simulated and (not isinstance(mf, str) or "<mujoco" not in mf):
             raise dataset_error(path, f"{name}.attrs['model_file']", "missing or not an MJCF xml string")
-        for field in fields:
+        for field in fields + ((schema.DEPTH_FIELD,) if schema.DEPTH_FIELD.name in grp else ()):
             where = f"{name}/{field.name}"
             _check_field(grp, field, n, path, where, image_hw)
             if field.name in ("actions", "states"):

@@ -10,6 +10,12 @@ Output keys (synih.keys), all batch-less:
     EEF_POS, EEF_QUAT, GRIPPER_QPOS   float32 [3], [4], [2]
     T_AV_IH                   float32 [4, 4] = rig.T_av_ih(T_w_gripper), the calibration chain
     fovy_key(AGENTVIEW)       float32 [1], rig.av_fovy (radians)
+    AV_IMAGE_NVS              uint8 [3, S, S], the agent view resized to S = ``nvs_image_size`` (only if set):
+                              for a synthesizer that reads a finer agent view than the policy
+    AV_DEPTH                  float32 [1, S, S] metres, ``Observation.av_depth`` resized (nearest) to
+                              S = ``nvs_image_size``, else ``image_size`` (only with ``depth``), and
+    fovy_key(EYE_IN_HAND)     float32 [1], rig.ih_fovy: what reprojecting the agent view into the
+                              in-hand camera reads (``synih.transforms.ReprojectAgentView``)
     reward float32 [1] = info["success"] (0 without it); done bool [1] = Observation.done;
     terminated = done with info["success"] (the episode ended in success); truncated = done otherwise
 Action: float32 [A], unbounded (``Robot.act`` validates and clips); a step is
@@ -40,10 +46,15 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from synih import keys
-from synih.images import resize_image
+from synih.images import resize_depth, resize_image
 from synih.robot import PROPRIO_SHAPES, CameraRig, Observation, Robot
 
 FOVY_AV = keys.fovy_key(keys.AGENTVIEW)
+FOVY_IH = keys.fovy_key(keys.EYE_IN_HAND)
+
+
+def _chw(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.array(image.transpose(2, 0, 1), order="C"))
 
 
 def _positive_int(value) -> bool:
@@ -55,7 +66,9 @@ class RobotEnv(EnvBase):
 
     robot: any :class:`Robot`; rig: its :class:`CameraRig`; image_size: (H, W) of the policy's
     images; action_dim: A (default: ``robot.action_dim``); after_act: ``Callable[[np.ndarray
-    float32 [A]], None]`` or None.
+    float32 [A]], None]`` or None. ``nvs_image_size`` and ``depth``: what the synthesizer reads
+    besides the policy's agent view (``EnvConfig.nvs_image_size`` / ``nvs_depth`` in simulation);
+    ``depth`` needs ``rig.ih_fovy`` and a robot whose observations carry ``av_depth``.
     """
 
     def __init__(
@@ -66,6 +79,8 @@ class RobotEnv(EnvBase):
         action_dim: int | None = None,
         *,
         after_act: Callable[[np.ndarray], None] | None = None,
+        nvs_image_size: int | None = None,
+        depth: bool = False,
     ):
         if not isinstance(robot, Robot):
             raise TypeError(
@@ -86,9 +101,20 @@ class RobotEnv(EnvBase):
             raise ValueError(f"RobotEnv: action_dim={action_dim} but {type(robot).__name__}.action_dim={robot_dim}")
         if after_act is not None and not callable(after_act):
             raise ValueError(f"RobotEnv: after_act={after_act!r}, expected a callable or None")
+        if nvs_image_size is not None and not _positive_int(nvs_image_size):
+            raise ValueError(f"RobotEnv: nvs_image_size={nvs_image_size!r}, expected a positive int or None")
+        if not isinstance(depth, bool):
+            raise ValueError(f"RobotEnv: depth={depth!r}, expected true or false")
+        if depth and rig.ih_fovy is None:
+            raise ValueError("RobotEnv: depth=True reprojects the agent view into the in-hand camera, but rig.ih_fovy is "
+                             "None; give the CameraRig the in-hand camera's vertical field of view")
         super().__init__(device=None, batch_size=torch.Size([]), allow_done_after_reset=True)
         self.robot, self.rig, self.after_act = robot, rig, after_act
         self.image_size, self.action_dim = (int(size[0]), int(size[1])), int(action_dim)
+        self.nvs_image_size = None if nvs_image_size is None else int(nvs_image_size)
+        self.depth = depth
+        s = self.nvs_image_size
+        self.depth_size = (s, s) if s else self.image_size
         self.observation: Observation | None = None
         self.observation_td: TensorDictBase | None = None
         self.timings = {"observe_ms": 0.0, "act_ms": 0.0}
@@ -105,6 +131,11 @@ class RobotEnv(EnvBase):
         obs[keys.GRIPPER_QPOS] = Unbounded(shape=PROPRIO_SHAPES["gripper_qpos"], **f32)
         obs[keys.T_AV_IH] = Unbounded(shape=(4, 4), **f32)
         obs[FOVY_AV] = Bounded(0.0, math.pi, shape=(1,), **f32)
+        if self.nvs_image_size:
+            obs[keys.AV_IMAGE_NVS] = Unbounded(shape=(3, self.nvs_image_size, self.nvs_image_size), dtype=torch.uint8)
+        if self.depth:
+            obs[keys.AV_DEPTH] = Unbounded(shape=(1, *self.depth_size), **f32)
+            obs[FOVY_IH] = Bounded(0.0, math.pi, shape=(1,), **f32)
         self.observation_spec = obs
         self.action_spec = Unbounded(shape=(self.action_dim,), **f32)
         self.reward_spec = Bounded(0.0, 1.0, shape=(1,), **f32)
@@ -121,13 +152,15 @@ class RobotEnv(EnvBase):
             raise TypeError(
                 f"RobotEnv: robot.observe() returned {type(obs).__name__}, expected synih.robot.Observation"
             )
-        av = resize_image(obs.av_image, self.image_size)
+        if self.depth and obs.av_depth is None:
+            raise ValueError("RobotEnv: the synthesizer reprojects the agent view by its depth, but robot.observe() gave "
+                             "no av_depth (an RGB-D agent camera's depth registered to av_image, in metres)")
         success = bool(obs.info.get("success", False))
         flag = lambda v: torch.tensor([v], dtype=torch.bool)  # noqa: E731
         f32 = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))  # noqa: E731
         td = TensorDict(
             {
-                keys.AV_IMAGE: torch.from_numpy(np.array(av.transpose(2, 0, 1), order="C")),
+                keys.AV_IMAGE: _chw(resize_image(obs.av_image, self.image_size)),
                 keys.EEF_POS: f32(obs.eef_pos),
                 keys.EEF_QUAT: f32(obs.eef_quat),
                 keys.GRIPPER_QPOS: f32(obs.gripper_qpos),
@@ -140,6 +173,11 @@ class RobotEnv(EnvBase):
             },
             batch_size=[],
         )
+        if self.nvs_image_size:
+            td.set(keys.AV_IMAGE_NVS, _chw(resize_image(obs.av_image, (self.nvs_image_size,) * 2)))
+        if self.depth:
+            td.set(keys.AV_DEPTH, torch.from_numpy(resize_depth(obs.av_depth, self.depth_size))[None])
+            td.set(FOVY_IH, f32([self.rig.ih_fovy]))
         self.observation, self.observation_td = obs, td.copy()
         self.timings["observe_ms"] = 1e3 * (time.perf_counter() - self.observed_at)
         return td

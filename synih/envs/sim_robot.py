@@ -6,6 +6,10 @@ in-hand camera is mounted on, read from the sim; ``rig`` is the sim's exact cali
 camera mount T_gripper->IH from the MJCF (``cam_pos``/``cam_quat`` in the parent body, MuJoCo's
 OpenGL camera axes flipped to OpenCV) and the agent-view extrinsic T_W->AV. So the deployment
 loop's T_AV->IH(t) must equal the env's own keys.T_AV_IH, which the tests check.
+
+Like a real camera, it gives one agent-view image at the finest size anything reads: with
+``EnvConfig.nvs_image_size`` the agent view at that size (the loop resizes it for the policy),
+and with ``EnvConfig.nvs_depth`` that image's depth as ``Observation.av_depth``.
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ class SimRobot:
             T_gripper_ih=opencv_to_opengl(mount_gl),  # the same axis flip both ways
             T_w_av=self.env.camera_poses()[keys.AGENTVIEW],
             av_fovy=float(np.deg2rad(model.cam_fovy[av])),
+            ih_fovy=float(np.deg2rad(model.cam_fovy[ih])),
         )
         self.action_dim = int(self.env.action_spec.shape[-1])
 
@@ -81,8 +86,10 @@ class SimRobot:
             raise RuntimeError("SimRobot.observe: the robot is closed")
         s = self.state
         hwc = lambda k: s.get(k).permute(1, 2, 0).numpy()  # noqa: E731
+        fine = self.env.config.nvs_image_size
         return Observation(
-            av_image=hwc(keys.AV_IMAGE),
+            av_image=hwc(keys.AV_IMAGE_NVS if fine else keys.AV_IMAGE),
+            av_depth=s.get(keys.AV_DEPTH)[0].numpy() if self.env.config.nvs_depth else None,
             eef_pos=s.get(keys.EEF_POS).numpy(), eef_quat=s.get(keys.EEF_QUAT).numpy(),
             gripper_qpos=s.get(keys.GRIPPER_QPOS).numpy(),
             T_w_gripper=self.T_w_gripper(),

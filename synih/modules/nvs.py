@@ -635,10 +635,23 @@ def nvs_batch(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
     return tuple(out)
 
 
+def agent_view_key(config: NVSConfig):
+    """The env's agent-view key the model's condition is made from: keys.AV_IMAGE_NVS (the agent
+    view rendered at ``av_source_size``) where set, else keys.AV_IMAGE (the policy's)."""
+    return keys.AV_IMAGE_NVS if config.av_source_size else keys.AV_IMAGE
+
+
+def condition_key(config: NVSConfig):
+    """The image key the model reads: keys.AV_WARP (the agent view reprojected into the in-hand
+    camera) for ``av_warp``, else :func:`agent_view_key`."""
+    return keys.AV_WARP if config.av_warp else agent_view_key(config)
+
+
 class NVSModule(TensorDictModuleBase):
     """TensorDictModule: AV image + T_AV->IH + AV fovy -> synthesized in-hand image.
 
-    Reads keys.AV_IMAGE (uint8 [..., 3, H, W]), keys.T_AV_IH ([..., 4, 4], OpenCV) and
+    Reads the model's condition image (``in_keys`` default: :func:`condition_key` - keys.AV_IMAGE,
+    AV_IMAGE_NVS or AV_WARP; uint8 [..., 3, H, W]), keys.T_AV_IH ([..., 4, 4], OpenCV) and
     keys.fovy_key(keys.AGENTVIEW) ([..., 1] radians); writes keys.IH_IMAGE (uint8
     [..., 3, H_out, W_out], ``out_hw`` or the input's H, W). Any leading batch dims. Runs under
     no_grad on the model's device; outputs go back to the input's device. ``seed`` fixes the
@@ -677,7 +690,7 @@ class NVSModule(TensorDictModuleBase):
         attention: str = "sdpa",
         compile: bool | str = False,
         per_frame_noise: bool = True,
-        in_keys=(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW)),
+        in_keys=None,
         out_key=keys.IH_IMAGE,
     ):
         super().__init__()
@@ -691,6 +704,8 @@ class NVSModule(TensorDictModuleBase):
         if attention not in ("sdpa", "eager"):
             raise ValueError(f"NVSModule: attention={attention!r}, expected 'sdpa' or 'eager'")
         self.model = model.eval()
+        if in_keys is None:
+            in_keys = (condition_key(model.config), keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
         self.in_keys = list(in_keys)
         self.out_keys = [out_key]
         self.sample_kwargs = dict(num_steps=num_steps, guidance_scale=guidance_scale, sampler=sampler, eta=eta,

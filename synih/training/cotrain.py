@@ -37,7 +37,8 @@ def synthesized_in_hand(buffer: DemoBuffer, nvs_dir, sampler_kwargs: dict, key: 
     if not (out / "meta.json").exists():
         frames = buffer.frames(split)
         hw = tuple(frames.get(keys.IH_IMAGE).shape[-2:])
-        module = NVSModule(load_nvs(nvs_dir).to(device), **{**sampler_kwargs, "out_hw": hw})
+        # the buffer holds the model's condition image under keys.AV_IMAGE (nvs_buffer's frames)
+        module = NVSModule(load_nvs(nvs_dir).to(device), **{**sampler_kwargs, "out_hw": hw}, in_keys=NVS_IN_KEYS)
         n, parts = frames.batch_size[0], []
         for i in range(0, n, batch_size):
             td = frames[i : i + batch_size].select(*NVS_IN_KEYS).apply(lambda x: x.as_subclass(torch.Tensor).to(device))

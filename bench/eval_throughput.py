@@ -115,21 +115,24 @@ def main(argv=None) -> dict:
     from synih.files import write_json
     from synih.modules.nvs import NVSModule, load_nvs
     from synih.modules.policy import load_policy
-    from synih.transforms import SynthesizeInHand
+    from synih.transforms import synthesis_transform
 
     torch.set_num_threads(1)
     load_before = os.getloadavg()
     seeds = list(range(args.trials))
-    nvs = NVSModule(load_nvs(args.nvs))
+    model, dual = load_nvs(args.nvs), load_policy(args.policy)
+    hw = tuple(dual.config.image_size)
     configs = {
         "av": (load_policy(args.policy_av), (keys.AGENTVIEW,), None),
-        "av_synih": (load_policy(args.policy), (keys.AGENTVIEW,), lambda: SynthesizeInHand(nvs)),
+        "av_synih": (dual, (keys.AGENTVIEW,), lambda: synthesis_transform(NVSModule(model, out_hw=hw))[0]),
     }
+    reads = {"nvs_image_size": model.config.av_source_size or None, "nvs_depth": model.config.av_warp}
     result = {"task": args.task, "trials": args.trials, "max_steps": args.max_steps, "load_before": load_before,
               "configs": {}}
     for name, (policy, cams, factory) in configs.items():
         size = policy.config.image_size[0]
-        env_cfg = EnvConfig(args.task, image_size=size, render_cameras=cams, horizon=args.max_steps, seed=0)
+        env_cfg = EnvConfig(args.task, image_size=size, render_cameras=cams, horizon=args.max_steps, seed=0,
+                            **(reads if factory is not None else {}))  # what the synthesizer reads besides the policy
         runs = [run_eval(policy, env_cfg, seeds, args.max_steps, w, factory) for w in args.workers]
         limit = env_limit(env_cfg, args.limit_steps, max(args.workers))
         base = runs[0]["steps_per_s"]

@@ -109,7 +109,7 @@ def main(argv=None) -> dict:
     from synih.files import write_json
     from synih.modules.nvs import NVSModule, load_nvs
     from synih.modules.policy import load_policy
-    from synih.transforms import synthesis_transform
+    from synih.transforms import synthesis_env_inputs, synthesis_transform
 
     spec = importlib.util.spec_from_file_location("nvs_speed", Path(__file__).with_name("nvs_speed.py"))
     nvs_speed = importlib.util.module_from_spec(spec)
@@ -140,9 +140,7 @@ def main(argv=None) -> dict:
         clock = {"seconds": 0.0, "frames": 0}
         clock_sampling(module.model, clock)
         factory = lambda m=module: synthesis_transform(m, device=args.device)[0]  # noqa: E731  (model stays resident)
-        mc = module.model.config  # what the synthesizer reads besides the policy's view (a finer one, its depth)
-        env_cfg = EnvConfig(**base, render_cameras=(keys.AGENTVIEW,), nvs_image_size=mc.av_source_size or None,
-                            nvs_depth=mc.av_warp)
+        env_cfg = EnvConfig(**base, render_cameras=(keys.AGENTVIEW,), **synthesis_env_inputs(module.model.config))
         rows.append({"views": "av_synih", "setting": name,
                      **run_variant(policy, env_cfg, args.queries, factory, clock)})
         del module.model.sample  # back to the class method

@@ -43,6 +43,7 @@ def held_out_frames(data, model_config, frames: int):
     from synih.data.collect import env_config_from_env_args
     from synih.data.hdf5 import open_dataset
     from synih.envs import make_env
+    from synih.transforms import synthesis_env_inputs
 
     with open_dataset(data) as src:
         env_args, hw = src.env_args, src.image_hw
@@ -50,7 +51,7 @@ def held_out_frames(data, model_config, frames: int):
     pairs = [(n, t) for n, ep in eps.items() for t in range(len(ep))]
     pick = [pairs[i] for i in np.linspace(0, len(pairs) - 1, min(frames, len(pairs))).round().astype(int)]
     config = dataclasses.replace(env_config_from_env_args(env_args, int(hw[0])), render_cameras=(keys.AGENTVIEW,),
-                                 nvs_depth=True, nvs_image_size=model_config.av_source_size or None)
+                                 **synthesis_env_inputs(model_config))
     env, out, loaded = make_env(config), [], None
     try:
         for name, t in pick:

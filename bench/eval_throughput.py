@@ -115,7 +115,7 @@ def main(argv=None) -> dict:
     from synih.files import write_json
     from synih.modules.nvs import NVSModule, load_nvs
     from synih.modules.policy import load_policy
-    from synih.transforms import synthesis_transform
+    from synih.transforms import synthesis_env_inputs, synthesis_transform
 
     torch.set_num_threads(1)
     load_before = os.getloadavg()
@@ -126,7 +126,7 @@ def main(argv=None) -> dict:
         "av": (load_policy(args.policy_av), (keys.AGENTVIEW,), None),
         "av_synih": (dual, (keys.AGENTVIEW,), lambda: synthesis_transform(NVSModule(model, out_hw=hw))[0]),
     }
-    reads = {"nvs_image_size": model.config.av_source_size or None, "nvs_depth": model.config.av_warp}
+    reads = synthesis_env_inputs(model.config)
     result = {"task": args.task, "trials": args.trials, "max_steps": args.max_steps, "load_before": load_before,
               "configs": {}}
     for name, (policy, cams, factory) in configs.items():

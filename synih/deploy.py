@@ -53,7 +53,7 @@ from synih.modules.policy import VisuomotorPolicy
 from synih.modules.policy_module import PolicyActor
 from synih.robot import CameraRig, Robot
 from synih.rollout import make_eval_env
-from synih.transforms import synthesis_transform
+from synih.transforms import synthesis_env_inputs, synthesis_transform
 
 logger = logging.getLogger("synih.deploy")
 
@@ -160,10 +160,8 @@ class DeployLoop:
         self.actor = PolicyActor(self.policy, seed=seed)
         self.rate = rate_limiter if rate_limiter is not None else (RateLimiter(rate_hz) if rate_hz else None)
         transform, self.synthesis = synthesis_transform(nvs) if nvs is not None else (None, None)
-        model_cfg = nvs.model.config if nvs is not None else None
-        self.base = RobotEnv(robot, rig, cfg.image_size, cfg.action_dim, after_act=self._executed,
-                             nvs_image_size=(model_cfg.av_source_size or None) if model_cfg else None,
-                             depth=bool(model_cfg and model_cfg.av_warp))
+        reads = synthesis_env_inputs(nvs.model.config) if nvs is not None else {}
+        self.base = RobotEnv(robot, rig, cfg.image_size, cfg.action_dim, after_act=self._executed, **reads)
         self.env = make_eval_env(self.policy, self.base, (lambda: transform) if transform is not None else None)
         self.t = self.queries = self.synthesized = 0
         self._sums = dict.fromkeys(TIMINGS, 0.0)
@@ -371,10 +369,8 @@ def _run(a) -> int:
     nvs = None
     if a.nvs:
         nvs = NVSModule(load_nvs(a.nvs).to(device), num_steps=a.nvs_steps, seed=a.seed, out_hw=(h, w))
-    model_cfg = nvs.model.config if nvs is not None else None  # what the synthesizer reads besides the policy's view
     config = EnvConfig(env_name=sim_env_name(a.policy, a.task), image_size=h, horizon=a.steps, seed=a.seed,
-                       nvs_image_size=(model_cfg.av_source_size or None) if model_cfg else None,
-                       nvs_depth=bool(model_cfg and model_cfg.av_warp))
+                       **(synthesis_env_inputs(nvs.model.config) if nvs is not None else {}))
     robot = SimRobot(config, render_in_hand=a.render_in_hand, seed=a.seed)
     try:
         loop = DeployLoop(robot, policy, robot.rig, a.log, nvs, rate_hz=a.rate or None, seed=a.seed, log_chunk=a.log_chunk,

@@ -243,6 +243,12 @@ def synthesis_transform(module: NVSModule, device=None) -> tuple[Transform, Synt
     return Compose(ReprojectAgentView(config.image_size, agent_view_key(config)), synthesize), synthesize
 
 
+def synthesis_env_inputs(config) -> dict:
+    """What a synthesizer with NVSConfig ``config`` reads from the env besides the policy's agent
+    view, as EnvConfig / RobotEnv keywords: the agent view at ``av_source_size`` and its depth."""
+    return {"nvs_image_size": config.av_source_size or None, "nvs_depth": bool(config.av_warp)}
+
+
 class SynthesisFactory:
     """Picklable factory of the in-hand synthesis transform (built in the evaluating process,
     where the batched env's observations arrive); keeps the time spent per synthesized frame.

@@ -296,7 +296,7 @@ def test_loop_synthesizes_from_the_agent_view_reprojected_by_its_depth(tmp_path,
     # The first query's frame is the synthesis of the reset observation's reprojected agent view,
     # as the evaluation's env computes it (the same robot, seed and calibration chain).
     twin = rgbd_sim_robot()
-    base = RobotEnv(twin, twin.rig, (SIZE, SIZE), nvs_image_size=2 * SIZE, depth=True)
+    base = RobotEnv(twin, twin.rig, (SIZE, SIZE), nvs_image_size=2 * SIZE, nvs_depth=True)
     try:
         first = ReprojectAgentView(16, keys.AV_IMAGE_NVS)(base.reset())
     finally:

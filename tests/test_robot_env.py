@@ -139,7 +139,7 @@ def test_robot_env_gives_what_the_simulators_env_gives_the_policy_and_the_synthe
 def test_robot_env_gives_a_reprojecting_synthesizer_the_finer_agent_view_and_its_depth():
     config = EnvConfig(env_name="Lift", image_size=SIZE, nvs_image_size=2 * SIZE, nvs_depth=True, horizon=3, seed=0)
     robot = SimRobot(config, seed=5)
-    env = RobotEnv(robot, robot.rig, (SIZE, SIZE), 7, nvs_image_size=2 * SIZE, depth=True)
+    env = RobotEnv(robot, robot.rig, (SIZE, SIZE), 7, nvs_image_size=2 * SIZE, nvs_depth=True)
     try:
         td = env.reset()
         for k in (keys.AV_IMAGE_NVS, keys.AV_DEPTH, keys.fovy_key(keys.EYE_IN_HAND)):
@@ -150,13 +150,13 @@ def test_robot_env_gives_a_reprojecting_synthesizer_the_finer_agent_view_and_its
         expected = resize_image(robot.observe().av_image, (SIZE, SIZE))
         assert torch.equal(td[keys.AV_IMAGE], torch.from_numpy(expected).permute(2, 0, 1))
         # A camera at another resolution: depth resized by nearest neighbour, never averaged across edges.
-        small = RobotEnv(robot, robot.rig, (SIZE, SIZE), 7, depth=True)
+        small = RobotEnv(robot, robot.rig, (SIZE, SIZE), 7, nvs_depth=True)
         depth = small.reset()[keys.AV_DEPTH]
         assert depth.shape == (1, SIZE, SIZE) and torch.isin(depth, robot.state[keys.AV_DEPTH]).all()
     finally:
         env.close()
     other = SimRobot(config, seed=5)
-    env = RobotEnv(other, other.rig, (SIZE, SIZE), 7, nvs_image_size=2 * SIZE, depth=True)
+    env = RobotEnv(other, other.rig, (SIZE, SIZE), 7, nvs_image_size=2 * SIZE, nvs_depth=True)
     try:
         check_env_specs(env)  # a reset and a rollout to the horizon (3 steps)
     finally:
@@ -176,8 +176,8 @@ def test_robot_env_rejects_bad_construction_in_one_line():
             ((robot, robot.rig, (SIZE, SIZE), 0), {}, ValueError, "action_dim=0, expected a positive int"),
             ((robot, robot.rig, (SIZE, SIZE)), {"after_act": 3}, ValueError, "after_act=3"),
             ((robot, robot.rig, (SIZE, SIZE)), {"nvs_image_size": 0}, ValueError, "nvs_image_size=0"),
-            ((robot, robot.rig, (SIZE, SIZE)), {"depth": 1}, ValueError, "depth=1, expected true or false"),
-            ((robot, dataclasses.replace(robot.rig, ih_fovy=None), (SIZE, SIZE)), {"depth": True}, ValueError,
+            ((robot, robot.rig, (SIZE, SIZE)), {"nvs_depth": 1}, ValueError, "nvs_depth=1, expected true or false"),
+            ((robot, dataclasses.replace(robot.rig, ih_fovy=None), (SIZE, SIZE)), {"nvs_depth": True}, ValueError,
              "rig.ih_fovy is None"),
         ]:
             with pytest.raises(exc, match=match) as err:

@@ -13,7 +13,7 @@ Output keys (synih.keys), all batch-less:
     AV_IMAGE_NVS              uint8 [3, S, S], the agent view resized to S = ``nvs_image_size`` (only if set):
                               for a synthesizer that reads a finer agent view than the policy
     AV_DEPTH                  float32 [1, S, S] metres, ``Observation.av_depth`` resized (nearest) to
-                              S = ``nvs_image_size``, else ``image_size`` (only with ``depth``), and
+                              S = ``nvs_image_size``, else ``image_size`` (only with ``nvs_depth``), and
     fovy_key(EYE_IN_HAND)     float32 [1], rig.ih_fovy: what reprojecting the agent view into the
                               in-hand camera reads (``synih.transforms.ReprojectAgentView``)
     reward float32 [1] = info["success"] (0 without it); done bool [1] = Observation.done;
@@ -66,9 +66,9 @@ class RobotEnv(EnvBase):
 
     robot: any :class:`Robot`; rig: its :class:`CameraRig`; image_size: (H, W) of the policy's
     images; action_dim: A (default: ``robot.action_dim``); after_act: ``Callable[[np.ndarray
-    float32 [A]], None]`` or None. ``nvs_image_size`` and ``depth``: what the synthesizer reads
-    besides the policy's agent view (``EnvConfig.nvs_image_size`` / ``nvs_depth`` in simulation);
-    ``depth`` needs ``rig.ih_fovy`` and a robot whose observations carry ``av_depth``.
+    float32 [A]], None]`` or None. ``nvs_image_size`` and ``nvs_depth``: what the synthesizer reads
+    besides the policy's agent view, as ``EnvConfig`` names them (``synih.transforms.synthesis_env_inputs``);
+    ``nvs_depth`` needs ``rig.ih_fovy`` and a robot whose observations carry ``av_depth``.
     """
 
     def __init__(
@@ -80,7 +80,7 @@ class RobotEnv(EnvBase):
         *,
         after_act: Callable[[np.ndarray], None] | None = None,
         nvs_image_size: int | None = None,
-        depth: bool = False,
+        nvs_depth: bool = False,
     ):
         if not isinstance(robot, Robot):
             raise TypeError(
@@ -103,16 +103,16 @@ class RobotEnv(EnvBase):
             raise ValueError(f"RobotEnv: after_act={after_act!r}, expected a callable or None")
         if nvs_image_size is not None and not _positive_int(nvs_image_size):
             raise ValueError(f"RobotEnv: nvs_image_size={nvs_image_size!r}, expected a positive int or None")
-        if not isinstance(depth, bool):
-            raise ValueError(f"RobotEnv: depth={depth!r}, expected true or false")
-        if depth and rig.ih_fovy is None:
-            raise ValueError("RobotEnv: depth=True reprojects the agent view into the in-hand camera, but rig.ih_fovy is "
+        if not isinstance(nvs_depth, bool):
+            raise ValueError(f"RobotEnv: nvs_depth={nvs_depth!r}, expected true or false")
+        if nvs_depth and rig.ih_fovy is None:
+            raise ValueError("RobotEnv: nvs_depth=True reprojects the agent view into the in-hand camera, but rig.ih_fovy is "
                              "None; give the CameraRig the in-hand camera's vertical field of view")
         super().__init__(device=None, batch_size=torch.Size([]), allow_done_after_reset=True)
         self.robot, self.rig, self.after_act = robot, rig, after_act
         self.image_size, self.action_dim = (int(size[0]), int(size[1])), int(action_dim)
         self.nvs_image_size = None if nvs_image_size is None else int(nvs_image_size)
-        self.depth = depth
+        self.depth = nvs_depth
         s = self.nvs_image_size
         self.depth_size = (s, s) if s else self.image_size
         self.observation: Observation | None = None

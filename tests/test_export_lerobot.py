@@ -156,3 +156,104 @@ def test_overwrite_replaces_only_when_complete(demos, exported, tmp_path):
     after = json.loads((out / "meta" / "info.json").read_text())
     assert after["total_episodes"] == 2 and camera_key(keys.AGENTVIEW, "extrinsics") in after["features"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["copy"]
+
+
+@pytest.fixture(scope="module")
+def demos_with_depth(demos, tmp_path_factory):
+    """The demos with the agent camera's depth at every frame, as an RGB-D recording holds it."""
+    import dataclasses
+
+    import torch
+
+    from synih.data import schema
+    from synih.data.collect import env_config_from_env_args
+    from synih.data.hdf5 import DemoWriter
+    from synih.envs import make_env
+
+    with open_dataset(demos) as src:
+        env_args, valid = src.env_args, set(src.mask("valid"))
+        episodes = {n: src.episode(n) for n in src.demos}
+    config = dataclasses.replace(env_config_from_env_args(env_args, SIZE), render_cameras=(keys.AGENTVIEW,),
+                                 nvs_depth=True)
+    env = make_env(config)
+    try:
+        for ep in episodes.values():
+            depth = torch.stack([env.reset_to_state(s, model_file=ep.model_file if t == 0 else None).get(keys.AV_DEPTH)
+                                 for t, s in enumerate(ep.states)])
+            ep.obs[schema.DEPTH_FIELD.name] = depth.movedim(-3, -1).numpy()
+    finally:
+        env.close()
+    path = tmp_path_factory.mktemp("depth") / "rgbd.hdf5"
+    with DemoWriter(path, env_args) as writer:
+        for name, ep in episodes.items():
+            writer.add(ep, name=name, split="valid" if name in valid else "train")
+    return path
+
+
+def test_depth_travels_as_a_16_bit_image_feature(demos_with_depth, tmp_path):
+    """The agent view's depth is exported as a millimetre PNG per frame (``datasets.Image``'s
+    ``{bytes, path}`` cells) outside ``observation.*``, and imported back to within 0.5 mm."""
+    import io
+
+    from PIL import Image
+
+    from synih.data import schema
+    from synih.data.export_lerobot import DEPTH_KEY
+
+    out = tmp_path / "rgbd"
+    info = export_lerobot(demos_with_depth, out)
+    f = info["features"][DEPTH_KEY]
+    assert f["dtype"] == "image" and f["shape"] == [SIZE, SIZE, 1] and f["info"]["depth_unit_m"] == 1e-3
+    col = read_parquet(out / info["data_path"].format(chunk_index=0, file_index=0)).column(DEPTH_KEY).to_pylist()
+    assert len(col) == info["total_frames"] and col[0]["path"] is None
+    with Image.open(io.BytesIO(col[0]["bytes"])) as im:
+        assert im.format == "PNG" and np.asarray(im).dtype == np.uint16
+    stats = json.loads((out / "meta" / "stats.json").read_text())[DEPTH_KEY]
+    assert np.asarray(stats["mean"]).shape == (1, 1, 1) and 0.1 < stats["min"][0][0][0] < stats["max"][0][0][0] < 5
+
+    back = tmp_path / "back.hdf5"
+    argv = [str(out), "--out", str(back), "--camera-features", "--action-key", "action",
+            "--av-key", image_key(keys.AGENTVIEW), "--ih-key", image_key(keys.EYE_IN_HAND),
+            "--pose-key", "observation.state", "--pose-names", *STATE_NAMES[:7], "--size", str(SIZE), str(SIZE),
+            "--av-depth-key", DEPTH_KEY]
+    assert import_main(argv) == 0
+    with open_dataset(demos_with_depth) as a, open_dataset(back) as b:
+        for na, nb in zip(a.demos, b.demos):
+            fields = (*schema.ALL_FIELDS, schema.DEPTH_FIELD)
+            da, db = (r.episode(n, fields=fields).obs[schema.DEPTH_FIELD.name] for r, n in ((a, na), (b, nb)))
+            assert db.shape == da.shape and db.dtype == np.float32
+            np.testing.assert_allclose(db, da, atol=5e-4 + 1e-6)
+
+    # Resized on import by nearest neighbour, so no depth between an edge and what lies behind it.
+    half = tmp_path / "half.hdf5"
+    assert import_main(argv[:2] + [str(half)] + argv[3:-4] + [str(SIZE // 2), str(SIZE // 2)] + argv[-2:]) == 0
+    with open_dataset(demos_with_depth) as a, open_dataset(half) as b:
+        da = a.episode(a.demos[0], fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD)).obs[schema.DEPTH_FIELD.name]
+        db = b.episode(b.demos[0], fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD)).obs[schema.DEPTH_FIELD.name]
+        np.testing.assert_allclose(db, da[:, 1::2, 1::2], atol=5e-4 + 1e-6)
+
+
+def test_depth_refusals_one_line(demos, demos_with_depth, exported, tmp_path, capsys):
+    import h5py
+
+    from synih.data.export_lerobot import DEPTH_KEY
+
+    mixed = tmp_path / "mixed.hdf5"
+    mixed.write_bytes(demos_with_depth.read_bytes())
+    with h5py.File(mixed, "a") as f:
+        del f["data/demo_1/obs/agentview_depth"]
+    assert main([str(mixed), str(tmp_path / "mixed")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "demo_1 lacks obs/agentview_depth" in err and "\n" not in err and not (tmp_path / "mixed").exists()
+
+    base = [str(exported), "--out", str(tmp_path / "x.hdf5"), "--camera-features", "--action-key", "action",
+            "--av-key", image_key(keys.AGENTVIEW), "--ih-key", image_key(keys.EYE_IN_HAND),
+            "--pose-key", "observation.state", "--pose-names", *STATE_NAMES[:7], "--size", str(SIZE), str(SIZE)]
+    assert import_main(base + ["--av-depth-key", image_key(keys.AGENTVIEW)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "dtype 'video', expected an 'image' feature" in err and "\n" not in err
+    assert import_main(base + ["--av-depth-key", DEPTH_KEY]) == 2  # an export without depth
+    assert f"feature {DEPTH_KEY!r} (--av-depth-key) not in the dataset" in capsys.readouterr().err
+    assert import_main(base + ["--av-depth-key", DEPTH_KEY, "--depth-unit", "0"]) == 2
+    assert "--depth-unit 0.0: expected metres per stored unit > 0" in capsys.readouterr().err
+    assert not (tmp_path / "x.hdf5").exists()

@@ -27,6 +27,10 @@ Per-frame features:
 ``camera.<camera>.extrinsics``    float32  [16]: camera-to-world 4x4, row-major, OpenCV axes
 ``camera.<camera>.intrinsics``    float32  [9]: K 3x3, row-major, at the video's resolution
 ``camera.T_av_ih``                float32  [16]: T_AV->IH, the synthesizer's pose condition
+``camera.agentview.depth``        image    [H, W, 1], only where the file has ``obs/agentview_depth``:
+                                           a 16-bit PNG in millimetres (``info.depth_unit_m``), 0 = no
+                                           reading, stored in the parquet as ``{bytes, path}`` (the
+                                           Hugging Face ``datasets.Image`` encoding LeRobot uses)
 ================================  =======  ============================================================
 
 Camera poses live under ``camera.``, not ``observation.``, so LeRobot's policies (which take every
@@ -49,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from synih import keys
+from synih.data import schema
 from synih.data.hdf5 import open_dataset
 from synih.geometry import relative_pose
 
@@ -79,6 +84,8 @@ def camera_key(camera: str, what: str) -> str:
 
 T_AV_IH_KEY = "camera.T_av_ih"
 STATE_KEY = "observation.state"
+DEPTH_KEY = camera_key(keys.AGENTVIEW, "depth")
+DEPTH_UNIT_M = 1e-3  # millimetres: a depth camera's own integer unit; 16 bits hold up to 65.535 m
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -117,6 +124,63 @@ class ImageStats:
         for q in QUANTILES:
             out[f"q{round(q * 100):02d}"] = v[(cdf >= q).argmax(1)]
         return {k: (s if k == "count" else s.reshape(3, 1, 1)) for k, s in out.items()}
+
+
+class DepthStats:
+    """Statistics of depth in metres over every pixel with a reading, exact, from a histogram of
+    the stored millimetres; shape [1, 1, 1] like an image feature's per-channel statistics."""
+
+    def __init__(self):
+        self.hist = np.zeros(2**16, dtype=np.int64)
+        self.frames = 0
+
+    def add(self, depth_mm: np.ndarray) -> None:
+        """depth_mm: uint16 [T, H, W] (0: no reading, left out)."""
+        self.hist += np.bincount(depth_mm.ravel(), minlength=2**16)
+        self.frames += len(depth_mm)
+
+    def stats(self) -> dict:
+        hist = self.hist.copy()
+        hist[0] = 0
+        v = np.arange(2**16) * DEPTH_UNIT_M
+        n = max(int(hist.sum()), 1)
+        mean = float((hist * v).sum() / n)
+        std = float(np.sqrt(max((hist * v**2).sum() / n - mean**2, 0.0)))
+        present = np.flatnonzero(hist)
+        lo, hi = (v[present[0]], v[present[-1]]) if len(present) else (0.0, 0.0)
+        cdf = np.cumsum(hist) / n
+        out = {"min": lo, "max": hi, "mean": mean, "std": std}
+        out.update({f"q{round(q * 100):02d}": v[int((cdf >= q).argmax())] for q in QUANTILES})
+        out = {k: np.full((1, 1, 1), x) for k, x in out.items()}
+        out["count"] = np.array([self.frames])
+        return out
+
+
+def depth_to_mm(depth_m: np.ndarray, where: str) -> np.ndarray:
+    """float metres [..., H, W] -> uint16 millimetres (rounded; 0 stays "no reading")."""
+    d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0)
+    if d.max(initial=0.0) > 65.535:
+        raise ValueError(f"{where}: depth up to {d.max():.1f} m, more than the 65.535 m a 16-bit millimetre PNG holds")
+    return np.round(d / DEPTH_UNIT_M).astype(np.uint16)
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """One uint8 or uint16 [H, W] image as PNG bytes (16-bit greyscale for uint16)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _image_column(pngs: list[bytes]):
+    """A ``struct<bytes: binary, path: string>`` column: what ``datasets.Image`` decodes."""
+    import pyarrow as pa
+
+    return pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.array([None] * len(pngs), pa.string())],
+                                      names=["bytes", "path"])
 
 
 def _jsonable(stats: dict) -> dict:
@@ -187,7 +251,7 @@ def _tasks_table(path: Path, tasks: list[str]) -> None:
                           "__index_level_0__": pa.array(tasks, pa.string())}, {"pandas": meta})
 
 
-def _features(hw, action_dim: int, fps: int, K: dict) -> dict:
+def _features(hw, action_dim: int, fps: int, K: dict, depth: bool = False) -> dict:
     video_info = {"video.height": int(hw[0]), "video.width": int(hw[1]), "video.codec": "h264",
                   "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps, "video.channels": 3,
                   "has_audio": False}
@@ -205,6 +269,10 @@ def _features(hw, action_dim: int, fps: int, K: dict) -> dict:
         feats[camera_key(cam, "extrinsics")] = {"dtype": "float32", "shape": [16], "names": MATRIX_NAMES}
         feats[camera_key(cam, "intrinsics")] = {"dtype": "float32", "shape": [9], "names": K_NAMES}
     feats[T_AV_IH_KEY] = {"dtype": "float32", "shape": [16], "names": MATRIX_NAMES}
+    if depth:
+        feats[DEPTH_KEY] = {"dtype": "image", "shape": [int(hw[0]), int(hw[1]), 1],
+                            "names": ["height", "width", "channels"],
+                            "info": {"depth_unit_m": DEPTH_UNIT_M, "registered_to": image_key(keys.AGENTVIEW)}}
     for k in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
     return feats
@@ -276,11 +344,17 @@ def _export(demos: Path, root: Path, task: str | None, mask: str | None, crf: in
         videos = {cam: _VideoWriter(root / VIDEO_PATH.format(video_key=image_key(cam), chunk_index=0, file_index=0),
                                     hw, fps, crf) for cam in keys.CAMERAS}
         frames, episodes, img_stats, K = {}, [], {cam: ImageStats() for cam in keys.CAMERAS}, {}
+        depth_pngs, depth_stats = [], DepthStats()
+        with_depth = schema.DEPTH_FIELD.name in reader.file["data"][names[0]]
         index = 0
         try:
             for e, name in enumerate(names):
-                ep = reader.episode(name)
+                ep = reader.episode(name, fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD))
                 n = len(ep)
+                if with_depth != (schema.DEPTH_FIELD.name in ep.obs):
+                    raise ValueError(f"{demos}: {name} {'lacks' if with_depth else 'has'} {schema.DEPTH_FIELD.name},"
+                                     f" but {names[0]} {'has' if with_depth else 'lacks'} it; expected every exported"
+                                     " demo to have the agent view's depth or none")
                 values = _frame_values(ep)
                 values.update({"timestamp": (np.arange(n) / fps).astype(np.float32),
                                "frame_index": np.arange(n), "episode_index": np.full(n, e),
@@ -300,6 +374,13 @@ def _export(demos: Path, root: Path, task: str | None, mask: str | None, crf: in
                     img_stats[cam].add(images)
                     ep_stats[vk] = one.stats()
                     K.setdefault(cam, np.asarray(ep.obs[f"obs/{cam}_intrinsic"][0], dtype=np.float64))
+                if with_depth:
+                    mm = depth_to_mm(ep.obs[schema.DEPTH_FIELD.name][..., 0], f"{demos}: {name}")
+                    depth_pngs += [png_bytes(d) for d in mm]
+                    one = DepthStats()
+                    one.add(mm)
+                    depth_stats.add(mm)
+                    ep_stats[DEPTH_KEY] = one.stats()
                 for k, v in values.items():
                     ep_stats[k] = vector_stats(v)
                     frames.setdefault(k, []).append(v)
@@ -311,8 +392,8 @@ def _export(demos: Path, root: Path, task: str | None, mask: str | None, crf: in
             for v in videos.values():
                 v.close()
     action_dim = frames["action"][0].shape[1]
-    features = _features(hw, action_dim, fps, K)
-    columns = {}
+    features = _features(hw, action_dim, fps, K, with_depth)
+    columns = {DEPTH_KEY: _image_column(depth_pngs)} if with_depth else {}
     for k, parts in frames.items():
         x = np.concatenate(parts)
         dtype = features[k]["dtype"]
@@ -325,6 +406,8 @@ def _export(demos: Path, root: Path, task: str | None, mask: str | None, crf: in
     _tasks_table(root / "meta" / "tasks.parquet", [task])
     stats = {k: _jsonable(vector_stats(np.concatenate(parts))) for k, parts in frames.items()}
     stats.update({image_key(cam): _jsonable(s.stats()) for cam, s in img_stats.items()})
+    if with_depth:
+        stats[DEPTH_KEY] = _jsonable(depth_stats.stats())
     info = {"codebase_version": CODEBASE_VERSION, "robot_type": _robot_type(env_args), "total_episodes": len(episodes),
             "total_frames": index, "total_tasks": 1, "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILE_MB,
             "video_files_size_in_mb": VIDEO_FILE_MB, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},

@@ -42,6 +42,13 @@ is read with ``camera_features``: per-frame extrinsics / intrinsics from the fea
 ``observation.images.``), no calibration file, and with ``action_key`` the dataset's own actions
 (and ``next.reward`` / ``next.done`` where present) instead of derived ones.
 
+An agent-view depth (``av_depth_key``) is read from a per-frame ``dtype: image`` feature: each
+frame a greyscale PNG (8/16-bit integers, or a 32-bit float TIFF) stored in the parquet as
+``{bytes, path}`` (the ``datasets.Image`` encoding), in units of ``info.depth_unit_m`` metres
+(millimetres when absent), registered to the agent-view video and at its resolution; 0 means no
+reading. It is resized by nearest neighbour and written as ``obs/agentview_depth``, what the
+reprojecting synthesizer needs from a recording.
+
 CLI: ``python -m synih.data.import_lerobot ROOT --out demos.hdf5 --calibration calib.yaml
 --av-key observation.images.front --ih-key observation.images.wrist --pose-key observation.state
 --pose-names x y z qx qy qz qw`` (or ``--mjcf robot.xml --joint-key observation.state --body gripper``);
@@ -72,7 +79,7 @@ from synih.data.real_episode import (
 )
 from synih.data.validate import validate_dataset
 from synih.geometry import calibrate_world_to_av, make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
-from synih.images import resize_image
+from synih.images import resize_depth, resize_image
 
 SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
 QUAT_ORDERS = ("xyzw", "wxyz")
@@ -137,9 +144,13 @@ class LeRobotImportConfig:
     env_name: str = "real_robot"
     camera_features: bool = False
     action_key: str | None = None
+    av_depth_key: str | None = None
+    depth_unit_m: float | None = None  # metres per stored unit (default: the feature's info.depth_unit_m, else 1e-3)
 
     def __post_init__(self):
         check_import_settings(self.size, self.tolerance_ms, self.pos_scale)
+        if self.depth_unit_m is not None and not self.depth_unit_m > 0:
+            raise ValueError(f"--depth-unit {self.depth_unit_m}: expected metres per stored unit > 0 (1e-3 for mm)")
         if self.pose is not None and self.fk is not None:
             raise ValueError("give the gripper pose either by --pose-key or by --mjcf/--joint-key, not both")
         if len(self.gripper_names) > 2:
@@ -353,6 +364,36 @@ def frames_at(path: Path, query_s: np.ndarray, tolerance_s: float, size) -> tupl
     return images, best, hw
 
 
+def depth_frames(cells: list, unit_m: float, video_hw, size, root: Path, where: str) -> np.ndarray:
+    """Depth [T, h, w] float32 metres at ``size`` (nearest) from per-frame ``{bytes, path}`` image
+    cells, each at the agent-view video's resolution ``video_hw``; 0 where there is no reading."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    out = []
+    for t, cell in enumerate(cells):
+        data = cell.get("bytes") if isinstance(cell, dict) else None
+        try:
+            if data is None:
+                path = cell.get("path") if isinstance(cell, dict) else None
+                if not path:
+                    raise ValueError(f"{where}: frame {t}: no image bytes or path")
+                data = (root / path).read_bytes()
+            with Image.open(io.BytesIO(data)) as im:
+                d = np.asarray(im)
+        except (OSError, UnidentifiedImageError) as e:
+            raise ValueError(_one_line(f"{where}: frame {t}: not a readable image ({e})"))
+        if d.ndim != 2 or not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
+            raise ValueError(f"{where}: frame {t}: image {d.shape} {d.dtype}, expected one greyscale channel of depth")
+        if tuple(d.shape) != tuple(video_hw):
+            raise ValueError(f"{where}: frame {t}: depth {d.shape[0]}x{d.shape[1]}, but the agent-view video is"
+                             f" {video_hw[0]}x{video_hw[1]}; expected the depth registered to the colour image")
+        d = d.astype(np.float32) * np.float32(unit_m)
+        out.append(resize_depth(np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)), size))
+    return np.stack(out)
+
+
 # ----------------------------------------------------------------------------- one episode
 
 def _intrinsics(cam: str, key: str, info: dict, calib_K: dict, video_hw, size, root: Path, calib_path) -> np.ndarray:
@@ -376,12 +417,14 @@ def camera_name(video_key: str) -> str:
 
 
 def recorded_episode(rows: dict, idx: np.ndarray, images: dict, T_w_g: np.ndarray, qpos: np.ndarray, cfg,
-                     video_hw: dict, attrs: dict) -> Episode:
+                     video_hw: dict, attrs: dict, av_depth: np.ndarray | None = None) -> Episode:
     """An :class:`Episode` of the kept frames ``idx`` whose camera poses (and, with ``action_key``,
     actions) are features of the dataset: no calibration chain, nothing derived but what is missing."""
     obs = {"obs/agentview_image": images["av"], "obs/robot0_eye_in_hand_image": images["ih"],
            "obs/robot0_eef_pos": T_w_g[:, :3, 3], "obs/robot0_eef_quat": matrix_to_quat_xyzw(T_w_g[:, :3, :3]),
            "obs/robot0_gripper_qpos": qpos}
+    if av_depth is not None:
+        obs[schema.DEPTH_FIELD.name] = av_depth[..., None]
     for cam, key, name in (("av", cfg.av_key, "agentview"), ("ih", cfg.ih_key, "robot0_eye_in_hand")):
         c = camera_name(key)
         obs[f"obs/{name}_extrinsic"] = rows[camera_key(c, "extrinsics")][idx].reshape(-1, 4, 4)
@@ -405,9 +448,11 @@ def _gripper_qpos(values: np.ndarray) -> np.ndarray:
 
 
 def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.ndarray, K: dict, calib: Calibration,
-                  cfg: LeRobotImportConfig, T_w_av: np.ndarray | None, source: str, video_hw: dict | None = None):
+                  cfg: LeRobotImportConfig, T_w_av: np.ndarray | None, source: str, video_hw: dict | None = None,
+                  av_depth: np.ndarray | None = None):
     """:class:`Episode` from one episode's parquet rows and matched video frames: calibrated, or with
-    ``cfg.camera_features`` from the rows' camera poses (``video_hw``: {"av"|"ih": (H, W)}).
+    ``cfg.camera_features`` from the rows' camera poses (``video_hw``: {"av"|"ih": (H, W)});
+    ``av_depth``: [T, h, w] metres per row, or None.
 
     ``frames``: {"av"|"ih": (images [T], |dt| [T])}. Returns (episode, report, T_w_av)."""
     tol = cfg.tolerance_ms / 1000.0
@@ -425,10 +470,13 @@ def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.
              "timestamp": rows["timestamp"][idx], "dropped_frames": report["dropped"]}
     if cfg.camera_features:
         images = {cam: np.stack([frames[cam][0][i] for i in idx]) for cam in ("av", "ih")}
-        return recorded_episode(rows, idx, images, T_w_g_all[idx], qpos_all[idx], cfg, video_hw, attrs), report, None
+        depth = av_depth[idx] if av_depth is not None else None
+        ep = recorded_episode(rows, idx, images, T_w_g_all[idx], qpos_all[idx], cfg, video_hw, attrs, depth)
+        return ep, report, None
     ep, T_w_av = real_episode(np.stack([frames["av"][0][i] for i in idx]), np.stack([frames["ih"][0][i] for i in idx]),
                               T_w_g_all[idx], qpos_all[idx], K["av"], K["ih"], calib, T_w_av, cfg.pos_scale, source,
-                              [int(rows["frame_index"][i]) for i in idx], attrs)
+                              [int(rows["frame_index"][i]) for i in idx], attrs,
+                              av_depth=av_depth[idx] if av_depth is not None else None)
     return ep, report, T_w_av
 
 
@@ -437,11 +485,13 @@ def build_episode(rows: dict, frames: dict, T_w_g_all: np.ndarray, qpos_all: np.
 class _Reader:
     """Resolves an episode's parquet rows (tables cached per data file) and video files."""
 
-    def __init__(self, root: Path, info: dict, columns):
+    def __init__(self, root: Path, info: dict, columns, image_columns=()):
         self.root, self.info, self.columns, self._tables = root, info, sorted(set(columns)), {}
+        self.image_columns = sorted(set(image_columns))
 
     def rows(self, ep: dict) -> dict:
-        """Episode ``ep``'s rows in frame order: {"frame_index" int [T], "timestamp" [T], feature: [T, D]}."""
+        """Episode ``ep``'s rows in frame order: {"frame_index" int [T], "timestamp" [T], feature: [T, D],
+        image feature: [T] ``{bytes, path}`` cells}."""
         import pyarrow.parquet as pq
 
         rel = self.info["data_path"].format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
@@ -450,8 +500,15 @@ class _Reader:
             if not path.is_file():
                 raise ValueError(f"{path}: data file missing (from meta/info.json data_path)")
             have = set(pq.read_schema(path).names)
-            table = pq.read_table(path, columns=[c for c in self.columns if c in have])
+            missing = [c for c in self.image_columns if c not in have]
+            if missing:
+                raise ValueError(f"{path}: column {missing[0]!r} missing (a feature of meta/info.json)")
+            table = pq.read_table(path, columns=[c for c in (*self.columns, *self.image_columns) if c in have])
             self._tables[path] = {k: column_values(table, k, str(path)) for k in self.columns}
+            for k in self.image_columns:
+                cells = np.empty(table.num_rows, dtype=object)
+                cells[:] = table.column(k).to_pylist()
+                self._tables[path][k] = cells
         cols, e = self._tables[path], int(ep["episode_index"])
         sel = np.flatnonzero(cols["episode_index"][:, 0] == e)
         sel = sel[np.argsort(cols["frame_index"][sel, 0], kind="stable")]
@@ -526,6 +583,13 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
     if cfg.action_key:
         feature(info, cfg.action_key, "--action-key", root)
         extra.append(cfg.action_key)
+    depth_unit = None
+    if cfg.av_depth_key:
+        feat = feature(info, cfg.av_depth_key, "--av-depth-key", root)
+        if feat.get("dtype") != "image":
+            raise ValueError(f"--av-depth-key {cfg.av_depth_key!r}: dtype {feat.get('dtype')!r}, expected an 'image'"
+                             " feature (one greyscale depth image per frame)")
+        depth_unit = cfg.depth_unit_m or float((feat.get("info") or {}).get("depth_unit_m", 1e-3))
     pose_key, pose_idx, fk = _gripper_source(info, root, cfg)
     grip_key = cfg.gripper_key or pose_key
     feature(info, grip_key, "--gripper-key", root)
@@ -538,13 +602,15 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
             raise ValueError(f"--episodes: episode {missing[0]} not in {root} (it has {len(have)} episodes,"
                              f" {have[0]}..{have[-1]})")
         episodes = [r for r in episodes if int(r["episode_index"]) in cfg.episodes]
-    reader = _Reader(root, info, ("index", "episode_index", "frame_index", "timestamp", pose_key, grip_key, *extra))
+    reader = _Reader(root, info, ("index", "episode_index", "frame_index", "timestamp", pose_key, grip_key, *extra),
+                     [cfg.av_depth_key] if cfg.av_depth_key else [])
     tol = cfg.tolerance_ms / 1000.0
     env_kwargs = {"source": SOURCE, "root": str(root), "codebase_version": info["codebase_version"],
                   "robot_type": info.get("robot_type"), "fps": info["fps"], "av_key": cfg.av_key, "ih_key": cfg.ih_key,
                   "episodes": [int(r["episode_index"]) for r in episodes], "tolerance_ms": cfg.tolerance_ms,
                   "image_size": list(cfg.size), "pos_scale": cfg.pos_scale,
                   "camera_features": cfg.camera_features, "action_key": cfg.action_key,
+                  "av_depth_key": cfg.av_depth_key, "depth_unit_m": depth_unit,
                   "gripper_pose": {"pose_key": cfg.pose.key, "quat_order": cfg.pose.quat_order} if cfg.pose else
                   {"mjcf": str(cfg.fk.mjcf), "joint_key": cfg.fk.joint_key, "body": cfg.fk.body, "units": cfg.fk.units}}
     reports, T_w_av = [], world_to_av_of(out, extend)
@@ -577,7 +643,12 @@ def import_lerobot(root, calibration, out, cfg: LeRobotImportConfig, extend: boo
                 frames[cam] = (imgs, dt)
                 if not cfg.camera_features:
                     K[cam] = _intrinsics(cam, key, info, calib_K, video_hw[cam], cfg.size, root, calibration)
-            demo, report, T_w_av = build_episode(rows, frames, T_w_g, qpos, K, calib, cfg, T_w_av, source, video_hw)
+            depth = None
+            if cfg.av_depth_key:
+                depth = depth_frames(rows[cfg.av_depth_key], depth_unit, video_hw["av"], cfg.size, root,
+                                     f"{source}: {cfg.av_depth_key}")
+            demo, report, T_w_av = build_episode(rows, frames, T_w_g, qpos, K, calib, cfg, T_w_av, source, video_hw,
+                                                 depth)
             report["episode"] = e
             report["demo"] = writer.add(demo)
             reports.append(report)
@@ -610,6 +681,9 @@ def main(argv=None) -> int:
     p.add_argument("--body", help="MJCF body or site of the gripper frame (with --mjcf)")
     p.add_argument("--gripper-key", help="feature with the gripper opening (default: the pose/joint feature)")
     p.add_argument("--gripper-names", nargs="+", default=[], help="1 or 2 entries of it")
+    p.add_argument("--av-depth-key", help="agent-view depth: an image feature registered to the agent view")
+    p.add_argument("--depth-unit", type=float, default=None,
+                   help="metres per stored depth unit (default: the feature's info.depth_unit_m, else 0.001)")
     p.add_argument("--episodes", type=int, nargs="+", default=[], help="episode indices (default: all)")
     p.add_argument("--tolerance-ms", type=float, default=d.tolerance_ms, help="max |video time - frame timestamp|")
     p.add_argument("--size", type=int, nargs=2, default=list(d.size), metavar=("H", "W"))
@@ -628,7 +702,7 @@ def main(argv=None) -> int:
             fk = FKSource(a.mjcf, a.joint_key, a.body, tuple(a.joint_names), tuple(a.mjcf_joints), a.joint_units)
         cfg = LeRobotImportConfig(a.av_key, a.ih_key, pose, fk, tuple(a.size), a.tolerance_ms, a.pos_scale,
                                   a.gripper_key, tuple(a.gripper_names), tuple(a.episodes), a.env_name,
-                                  a.camera_features, a.action_key)
+                                  a.camera_features, a.action_key, a.av_depth_key, a.depth_unit)
         reports = import_lerobot(a.root, a.calibration, a.out, cfg, extend=a.extend)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

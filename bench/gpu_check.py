@@ -180,7 +180,7 @@ def check_policy_training(device: torch.device, reduced: bool, steps: int) -> di
     data = policy_speed.make_batch(cfg, batch).to(device)
     policy = _random_policy(cfg, device).train()
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=True), tmp)
+        trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, amp="bf16"), tmp)
         trainer.train_step(data)
         times = []
         for _ in range(steps):

@@ -45,7 +45,7 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--warmup", type=int, default=200)
     ap.add_argument("--ema-decay", type=float, default=0.999)
-    ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=False)
+    ap.add_argument("--amp", default="none", choices=("auto", "bf16", "none"))
     ap.add_argument("--width", type=int, default=16)
     ap.add_argument("--feature-dim", type=int, default=128)
     ap.add_argument("--down-dims", default="64,128,256")
@@ -74,7 +74,7 @@ def trainer_config(a: argparse.Namespace) -> TrainerConfig:
     return TrainerConfig(
         num_steps=a.steps, lr=a.lr, weight_decay=1e-6, warmup_steps=a.warmup, ema_max_decay=a.ema_decay,
         checkpoint_every=max(a.steps // 4, 1), val_every=max(a.steps // 4, 1), log_every=max(a.steps // 20, 1),
-        bf16=a.bf16,
+        amp=a.amp,
     )  # fmt: skip
 
 
@@ -99,7 +99,7 @@ def measure(a: argparse.Namespace, buffer, views: str, tmp: Path, steps: int = 5
     windows = buffer.policy_windows("train", batch_size=a.batch, obs_horizon=cfg.obs_horizon, pred_horizon=cfg.pred_horizon,
                                     action_horizon=cfg.n_action_steps, obs_keys=(*cfg.image_keys, *keys.PROPRIO_KEYS))
     with tempfile.TemporaryDirectory(dir=tmp) as d:
-        trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=a.bf16), d)
+        trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, amp=a.amp), d)
         for _ in range(2):
             trainer.train_step(windows.sample())
         t0 = time.perf_counter()
@@ -116,7 +116,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     views_list = a.views.split(",")
     settings = (f"{a.image_size}px w{a.width} unet{a.down_dims} H{a.pred_horizon} obs{a.obs_horizon} "
-                f"act{a.n_action_steps} b{a.batch} lr{a.lr:g} ema{a.ema_decay:g} bf16={a.bf16} "
+                f"act{a.n_action_steps} b{a.batch} lr{a.lr:g} ema{a.ema_decay:g} amp={a.amp} "
                 f"demos={len(buffer.episodes('train'))} threads={a.threads}")  # fmt: skip
     if a.measure:
         for v in views_list:

@@ -32,11 +32,11 @@ def make_batch(cfg: PolicyConfig, batch: int) -> TensorDict:
     return TensorDict(data, batch_size=[batch])
 
 
-def measure(cfg: PolicyConfig, batch: int, steps: int, queries: int, bf16: bool, tmp: str) -> dict[str, float]:
+def measure(cfg: PolicyConfig, batch: int, steps: int, queries: int, amp: str, tmp: str) -> dict[str, float]:
     """Mean seconds per train step (after one warm-up step) and ms per batch-1 query."""
     data = make_batch(cfg, batch)
     policy = VisuomotorPolicy(cfg).fit_normalizers(data)
-    trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, bf16=bf16), tmp)
+    trainer = PolicyTrainer(policy, TrainerConfig(num_steps=10**6, warmup_steps=0, amp=amp), tmp)
     trainer.train_step(data)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3, help="timed train steps per row")
     ap.add_argument("--queries", type=int, default=5, help="timed inference queries per row")
     ap.add_argument("--pred-horizon", type=int, default=16)
-    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast in training")
+    ap.add_argument("--amp", default="none", choices=("auto", "bf16", "none"), help="autocast in training")
     ap.add_argument("--quick", action="store_true", help="only the CPU-profile rows")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -72,14 +72,14 @@ def main() -> None:
     if not args.quick:
         rows += [("paper-width", paper, b, 8) for b in ("fmp", "dp")]
         rows += [("84px b64 w64", paper, "fmp", 64), ("84px b64 w16", dict(paper, width=16, down_dims=(64, 128, 256), feature_dim=64), "fmp", 64)]
-    print(f"threads={args.threads} pred_horizon={args.pred_horizon} two views, obs_horizon 2, bf16={args.bf16}")
+    print(f"threads={args.threads} pred_horizon={args.pred_horizon} two views, obs_horizon 2, amp={args.amp}")
     print(f"{'size':14s} {'backbone':8s} {'px':>4s} {'width':>5s} {'unet':>14s} {'batch':>5s} {'params M':>8s} {'s/step':>7s} {'samples/s':>9s} {'ms/query':>8s}")
     import tempfile
 
     for name, size, backbone, batch in rows:
         cfg = PolicyConfig(objective=backbone, pred_horizon=args.pred_horizon, num_inference_steps=10 if backbone == "fmp" else 16, **size)
         with tempfile.TemporaryDirectory() as tmp:
-            r = measure(cfg, batch, args.steps, args.queries, args.bf16, tmp)
+            r = measure(cfg, batch, args.steps, args.queries, args.amp, tmp)
         dims = "/".join(map(str, cfg.down_dims))
         print(
             f"{name:14s} {backbone:8s} {cfg.image_size[0]:4d} {cfg.width:5d} {dims:>14s} {batch:5d} {r['params_M']:8.2f} "

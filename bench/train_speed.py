@@ -8,7 +8,7 @@ timed steps after two warm-up steps, on random inputs of the right shapes (speed
 on content). Variants, each on a freshly built trainer, interleaved over ``--repeats``
 rounds so that load drift hits all of them alike:
 
-- ``today``: the settings the pipeline uses (the profile's autocast: policy bf16, NVS amp "auto";
+- ``today``: the settings the pipeline uses (the profile's autocast: amp "auto" for both;
   fused AdamW);
 - ``fp32``: autocast off;
 - ``channels_last``: the model's 4-D weights (and so its conv activations) in NHWC;
@@ -66,7 +66,7 @@ def policy_trainer(variant: str, tmp: str):
     torch.manual_seed(0)
     batch = make_batch(policy_cfg, int(cfg.policy.batch_size))
     policy = VisuomotorPolicy(policy_cfg).fit_normalizers(batch)
-    trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, bf16=trainer_cfg.bf16 and variant != "fp32")
+    trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, amp="none" if variant == "fp32" else trainer_cfg.amp)
     return PolicyTrainer(policy, trainer_cfg, tmp), policy, batch
 
 
@@ -85,9 +85,12 @@ def nvs_trainer(variant: str, tmp: str, image_size: int | None = None):
     torch.manual_seed(0)
     model = NVSModel(nvs_cfg)
     b, size = trainer_cfg.batch_size, int(cfg.env.image_size)
+    # the condition image at the size the model reads: the reprojection at its resolution, the
+    # finer agent-view render, or the policy's agent view
+    av = nvs_cfg.image_size if nvs_cfg.av_warp else (nvs_cfg.av_source_size or size)
     T = torch.eye(4).expand(b, 4, 4).clone()
     T[:, :3, 3] = torch.randn(b, 3) * 0.1
-    frames = TensorDict({keys.AV_IMAGE: torch.randint(0, 256, (b, 3, size, size), dtype=torch.uint8),
+    frames = TensorDict({keys.AV_IMAGE: torch.randint(0, 256, (b, 3, av, av), dtype=torch.uint8),
                          keys.IH_IMAGE: torch.randint(0, 256, (b, 3, size, size), dtype=torch.uint8),
                          keys.T_AV_IH: T, keys.fovy_key(keys.AGENTVIEW): torch.full((b, 1), 0.8)}, batch_size=[b])
     trainer_cfg = dataclasses.replace(trainer_cfg, num_steps=10**6, time_budget_s=None,

@@ -53,6 +53,7 @@ policy:              # the policy architecture (PolicyConfig) + its training; pa
     num_steps: 100000
     lr: 1.0e-4
     warmup_steps: 500
+    amp: auto           # bf16 autocast where the device runs it fast (CUDA, AMX CPUs); fp32 elsewhere | bf16 | none
     checkpoint_every: 5000
     keep_checkpoints: 2   # step checkpoints kept (the newest); more for stage=curve, which evaluates each
     val_every: 2000

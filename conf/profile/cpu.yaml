@@ -24,7 +24,6 @@ policy:
     lr: 1.0e-3
     warmup_steps: 50
     ema_max_decay: 0.999
-    bf16: true
     checkpoint_every: 500
     val_every: 500
     log_every: 100

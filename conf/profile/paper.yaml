@@ -10,7 +10,6 @@ env:
 policy:
   train:
     num_steps: 100000
-    bf16: true
 eval:
   num_seeds: 50
   repeats: 3

@@ -53,7 +53,9 @@ class TrainerConfig:
     keep_checkpoints: int = 2
     val_every: int = 500
     log_every: int = 50
-    bf16: bool = False  # bfloat16 autocast for forward/backward
+    # bfloat16 autocast of forward/backward: "bf16", "none", or "auto" where the device runs it fast
+    # (CUDA with bf16, CPUs with AMX); elsewhere emulated bf16 is many times slower than fp32
+    amp: str = "none"
     device: str = "cpu"
 
     def __post_init__(self):
@@ -63,6 +65,8 @@ class TrainerConfig:
                 raise ValueError(f"TrainerConfig.{name}={getattr(self, name)}: expected >= 1")
         if self.warmup_steps < 0 or self.val_every < 0:
             raise ValueError("TrainerConfig warmup_steps/val_every: expected >= 0")
+        if self.amp not in ("auto", "bf16", "none"):
+            raise ValueError(f"TrainerConfig.amp={self.amp!r}: expected 'auto', 'bf16' or 'none'")
 
 
 def checkpoint_policy(path: str | Path) -> VisuomotorPolicy:
@@ -91,7 +95,7 @@ class PolicyTrainer(Trainer):
             policy.parameters(), run_dir, lr=config.lr, betas=config.betas, weight_decay=config.weight_decay,
             lr_schedule=config.lr_schedule, warmup_steps=config.warmup_steps, num_steps=config.num_steps,
             grad_clip=config.grad_clip, ema=(config.ema_max_decay, config.ema_power) if config.use_ema else None,
-            amp="bf16" if config.bf16 else "none", device=config.device, keep_checkpoints=config.keep_checkpoints,
+            amp=config.amp, device=config.device, keep_checkpoints=config.keep_checkpoints,
             logger=logger, tag="policy",
         )  # fmt: skip
         self.distributed = dist.is_available() and dist.is_initialized()

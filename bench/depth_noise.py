@@ -22,15 +22,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def corrupt_depth(depth, sigma_m: float, holes: float, generator):
-    """depth [B, 1, H, W] metres -> with noise sigma_m * (z / 1 m)^2 and a ``holes`` fraction of zeros."""
-    import torch
-
-    noisy = depth + sigma_m * depth.square() * torch.randn(depth.shape, generator=generator)
-    keep = torch.rand(depth.shape, generator=generator) >= holes
-    return torch.where(keep & (depth > 0), noisy.clamp_min(0.0), torch.zeros_like(depth))
-
-
 def held_out_frames(data, model_config, frames: int):
     """Evenly spaced frames of the validation demos, replayed with the agent view the model reads
     and its depth; plus the real in-hand image of each (the file's). A TensorDict [frames]."""
@@ -83,7 +74,7 @@ def main(argv=None) -> dict:
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.files import write_json
-    from synih.images import reproject
+    from synih.images import corrupt_depth, reproject
     from synih.modules.nvs import NVSModule, agent_view_key, load_nvs
     from synih.nvs_eval import image_metrics, varying_pixel_mask
 

@@ -95,6 +95,10 @@ eval:
     rot_deg: 0.0      #   this rotation angle about a random axis (degrees)
     trans_mm: 0.0     #   and this translation norm in a random direction (mm); 0, 0 = the exact pose
     seed: 0
+  depth_noise:        # a real RGB-D camera's depth for the reprojecting synthesizer (views=av_synih, nvs.model.av_warp)
+    sigma_mm: 0.0     #   noise at 1 m, growing with the square of the distance (a RealSense D4xx: ~5)
+    holes: 0.0        #   fraction of pixels without a reading; 0, 0 = the simulator's exact depth
+    seed: 0
 
 results:
   dir: null           # also write each results.json as <dir>/<profile>[-<arm>]/<task>/<views>.json (e.g. results)

@@ -3,7 +3,7 @@
     python -m synih.ablate NAME [hydra overrides] [--out DIR] [--dry-run] [--force] [--only A,B] [--base PATH]
 
 Run from the synih checkout: ``NAME`` is a sweep definition in ``conf/ablation/NAME.yaml`` of the
-current directory (calibration, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_gripper_crop, nvs_resolution, nvs_steps, nvs_source_size, nvs_onpolicy, nvs_warp,
+current directory (calibration, depth_noise, nvs_objective, nvs_inputs, nvs_pose_map, nvs_hidden_gripper, nvs_gripper_crop, nvs_resolution, nvs_steps, nvs_source_size, nvs_onpolicy, nvs_warp,
 crop, backbone, pretrained_vs_finetuned)::
 
     title: what the sweep asks

@@ -31,6 +31,15 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(depth[rows[:, None], cols[None, :]])
 
 
+def corrupt_depth(depth: torch.Tensor, sigma_m: float, holes: float, generator: torch.Generator) -> torch.Tensor:
+    """A stereo / structured-light camera's depth from exact ``depth`` [..., H, W] metres: noise
+    ``sigma_m * (z / 1 m)^2 * N(0, 1)`` (its error grows with the square of the distance), then a
+    ``holes`` fraction of the pixels without a reading (0); 0 stays 0. Draws from ``generator``."""
+    noisy = depth + sigma_m * depth.square() * torch.randn(depth.shape, generator=generator, dtype=depth.dtype)
+    keep = torch.rand(depth.shape, generator=generator) >= holes
+    return torch.where(keep & (depth > 0), noisy.clamp_min(0.0), torch.zeros_like(depth))
+
+
 def image_grid(columns: list[torch.Tensor], rows: int | None = None, pad: int = 2) -> np.ndarray:
     """uint8 HWC grid of ``columns`` (each uint8 [B, 3, H, W]), one row per frame, white padding."""
     rows = min(c.shape[0] for c in columns) if rows is None else rows

@@ -788,15 +788,16 @@ def eval_trials(cfg: DictConfig) -> dict:
 
 def in_hand_transform(cfg: DictConfig):
     """The factory of the view config's in-hand source transform at evaluation: synthesis (where
-    ``views.in_hand_source`` is nvs), then calibration noise on T_AV->IH (``eval.pose_noise``);
-    None where the env renders what the policy reads."""
+    ``views.in_hand_source`` is nvs), behind calibration noise on T_AV->IH (``eval.pose_noise``)
+    and a real camera's depth noise (``eval.depth_noise``); None where the env renders what the
+    policy reads."""
     transform = None
     if cfg.views.in_hand_source == "nvs":
         from synih.transforms import SynthesisFactory
 
         transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(_plain(cfg.nvs.sampler) or {}), resolve_device(cfg.device),
                                      out_hw=image_hw(cfg))
-    return with_pose_noise(cfg, transform)
+    return with_depth_noise(cfg, with_pose_noise(cfg, transform))
 
 
 def evaluate(cfg: DictConfig, policy_id: str, policy, transform, label: str, videos: bool = False):
@@ -866,7 +867,7 @@ def protocol_results(cfg: DictConfig, run: EvalRun) -> dict:
                          av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
                          profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
                          label=cfg.views.get("label", cfg.views.name), policy_cameras=list(cfg.views.policy_cameras),
-                         **pose_noise_fields(cfg))
+                         **pose_noise_fields(cfg), **depth_noise_fields(cfg))
 
 
 def report_results(cfg: DictConfig, results: dict, videos=()) -> Path:
@@ -1022,6 +1023,34 @@ def with_pose_noise(cfg: DictConfig, factory):
     return PoseNoiseFactory(factory, **noise)
 
 
+def depth_noise(cfg: DictConfig) -> dict:
+    """``eval.depth_noise`` as plain numbers {sigma_mm, holes, seed} (zeros when absent)."""
+    node = cfg.eval.get("depth_noise") or {}
+    return {"sigma_mm": float(node.get("sigma_mm", 0.0)), "holes": float(node.get("holes", 0.0)),
+            "seed": int(node.get("seed", 0))}
+
+
+def depth_noise_fields(cfg: DictConfig) -> dict:
+    """The ``depth_noise`` entry of ``results.json`` where the synthesizer reads the agent view's
+    depth (nothing otherwise)."""
+    reads_depth = cfg.views.in_hand_source == "nvs" and bool(cfg.nvs.model.get("av_warp"))
+    return {"depth_noise": depth_noise(cfg)} if reads_depth else {}
+
+
+def with_depth_noise(cfg: DictConfig, factory):
+    """``factory`` unchanged for the simulator's exact depth, else a :class:`DepthNoiseFactory` around it."""
+    noise = depth_noise(cfg)
+    if noise["sigma_mm"] == 0 and noise["holes"] == 0:
+        return factory
+    if not depth_noise_fields(cfg):
+        raise ValueError(f"eval.depth_noise={noise}: views={cfg.views.name} with nvs.model.av_warp="
+                         f"{cfg.nvs.model.get('av_warp')} reads no depth, so depth noise changes nothing (use"
+                         " views=av_synih with the reprojecting synthesizer, nvs.model.av_warp=true)")
+    from synih.transforms import DepthNoiseFactory
+
+    return DepthNoiseFactory(factory, **noise)
+
+
 # --------------------------------------------------------------------------------- config check
 IN_HAND_SOURCES = ("none", "render", "nvs")
 SAMPLER_NAMES = ("ddim", "dpm", "student")
@@ -1065,6 +1094,8 @@ def check_config(cfg: DictConfig) -> None:
     _setting(cfg, "collect.commit_every_s", float, 0.0)
     _setting(cfg, "eval.pose_noise.rot_deg", float, 0.0, 180.0)
     _setting(cfg, "eval.pose_noise.trans_mm", float, 0.0, 1000.0)
+    _setting(cfg, "eval.depth_noise.sigma_mm", float, 0.0, 1000.0)
+    _setting(cfg, "eval.depth_noise.holes", float, 0.0, 0.99)
     _setting(cfg, "eval.nvs_hide_gripper", float, 0.01, 1.0, none_ok=True)
     _setting(cfg, "eval.nvs_hide_gripper_decoys", int, 0, none_ok=True)
     if cfg.policy.train.get("synth_ih_prob") is not None:

@@ -10,9 +10,11 @@ obs_horizon, ...]); the frames of all envs and window slots go through the model
 again (a window that overlaps the last query's, or the reset's repeated padding frames).
 ``ReprojectAgentView`` draws the agent view in the in-hand camera by its depth for a synthesizer
 that reads that (``NVSConfig.av_warp``). ``PerturbPose`` (the calibration ablation) perturbs
-T_AV->IH by a fixed-size SE(3) error per episode before those transforms read it.
-``synthesis_transform`` gives the transform a model needs; ``SynthesisFactory`` and
-``PoseNoiseFactory`` build them from plain arguments (picklable, for evaluation's workers).
+T_AV->IH by a fixed-size SE(3) error per episode before those transforms read it; ``CorruptDepth``
+makes the simulator's exact depth a real RGB-D camera's (noise, holes) before the reprojection.
+``synthesis_transform`` gives the transform a model needs; ``SynthesisFactory``,
+``PoseNoiseFactory`` and ``DepthNoiseFactory`` build them from plain arguments (picklable, for
+evaluation's workers).
 """
 
 from __future__ import annotations
@@ -28,8 +30,8 @@ from torchrl.envs.transforms import Compose, ModuleTransform, Transform
 
 from synih import keys
 from synih.geometry import make_se3
-from synih.images import reproject
-from synih.modules.nvs import NVSModule, agent_view_key, frame_signatures, load_nvs
+from synih.images import corrupt_depth, reproject
+from synih.modules.nvs import NVSModule, agent_view_key, frame_generators, frame_signatures, load_nvs
 
 
 class SynthesizeInHand(ModuleTransform):
@@ -216,6 +218,40 @@ class PerturbPose(Transform):
         return observation_spec
 
 
+class CorruptDepth(Transform):
+    """Replace the agent view's exact depth keys.AV_DEPTH float [*B, 1, H, W] (metres) by what a
+    stereo or structured-light RGB-D camera measures (:func:`synih.images.corrupt_depth`): noise of
+    ``sigma_mm`` at 1 m growing with the square of the distance, and a ``holes`` fraction of the
+    pixels without a reading. Each frame's noise is drawn from ``seed`` and that frame's exact
+    depth (:func:`synih.modules.nvs.frame_generators`): new at every step as a camera's, and the
+    same for a frame seen again in the next query's observation window, whatever it is batched
+    with. Apply it before ``ReprojectAgentView``; the policy never reads the depth. For a
+    reference: a RealSense D4xx is specified at about 5 mm at 1 m. The spec is unchanged."""
+
+    def __init__(self, sigma_mm: float, holes: float = 0.0, seed: int = 0):
+        if not math.isfinite(sigma_mm) or sigma_mm < 0:
+            raise ValueError(f"CorruptDepth: sigma_mm={sigma_mm}: expected a finite value >= 0 (noise at 1 m, mm)")
+        if not 0.0 <= holes < 1.0:
+            raise ValueError(f"CorruptDepth: holes={holes}: expected a fraction of pixels in [0, 1)")
+        super().__init__(in_keys=[keys.AV_DEPTH], out_keys=[keys.AV_DEPTH])
+        self.sigma_mm, self.holes, self.seed = float(sigma_mm), float(holes), int(seed)
+
+    def _apply_transform(self, depth: torch.Tensor) -> torch.Tensor:
+        frames = depth.reshape(-1, *depth.shape[-3:]).cpu()
+        out = [corrupt_depth(f, self.sigma_mm / 1000.0, self.holes, g)
+               for f, g in zip(frames, frame_generators(self.seed, frames))]
+        return torch.stack(out).reshape(depth.shape).to(depth.device)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        if keys.AV_DEPTH not in observation_spec.keys(True, True):
+            raise KeyError("CorruptDepth: the env's observation spec has no agent-view depth (render it: "
+                           "EnvConfig.nvs_depth, for a synthesizer that reads the reprojected agent view)")
+        return observation_spec
+
+
 # ------------------------------------------------------------------------------ factories
 # Evaluation builds its transforms in the process where the batched env's observations arrive:
 # these picklable factories carry plain arguments there (a model directory, the sampler's settings).
@@ -290,6 +326,21 @@ class PoseNoiseFactory:
         seed = int(np.random.SeedSequence([self.seed, self.built]).generate_state(1)[0])
         self.built += 1
         return Compose(PerturbPose(self.rot_deg, self.trans_mm, seed=seed), self.synthesis())
+
+    def ms_per_frame(self) -> float:
+        return self.synthesis.ms_per_frame()
+
+
+class DepthNoiseFactory:
+    """Factory of ``Compose(CorruptDepth, synthesis transform)``: the reprojecting synthesizer
+    reads a real RGB-D camera's depth instead of the simulator's exact one (the noise of a frame
+    depends on ``seed`` and the frame only, so not on which worker renders it)."""
+
+    def __init__(self, synthesis, sigma_mm: float, holes: float = 0.0, seed: int = 0):
+        self.synthesis, self.sigma_mm, self.holes, self.seed = synthesis, sigma_mm, holes, seed
+
+    def __call__(self):
+        return Compose(CorruptDepth(self.sigma_mm, self.holes, seed=self.seed), self.synthesis())
 
     def ms_per_frame(self) -> float:
         return self.synthesis.ms_per_frame()

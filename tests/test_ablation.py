@@ -1,5 +1,6 @@
 """The ablation machinery: the calibration-error transform (exact sizes, per-episode
-constancy, seeding, identity, specs on the real Lift env, the pipeline hook), the frozen-base
+constancy, seeding, identity, specs on the real Lift env, the pipeline hook), the RGB-D camera's
+depth noise (its model on the real Lift depth, its hook before the reprojection), the frozen-base
 synthesizer, every sweep's jobs composing into valid configs, and the sweep report (table, CSV,
 plots, NVS image grid) from results files written by the real results builder."""
 
@@ -41,7 +42,7 @@ from synih.transforms import PerturbPose, SynthesizeInHand
 
 EXACT = ("camera", "T_av_ih_exact")  # the pose before the perturbation, copied by the test's env
 TINY = TINY_NVS
-JOBS = {"calibration": 11, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "nvs_pose_map": 3, "nvs_hidden_gripper": 3,
+JOBS = {"calibration": 11, "depth_noise": 5, "nvs_objective": 2, "nvs_inputs": 3, "nvs_resolution": 2, "nvs_pose_map": 3, "nvs_hidden_gripper": 3,
         "nvs_gripper_crop": 2, "nvs_steps": 3, "nvs_source_size": 2, "nvs_onpolicy": 4, "nvs_warp": 2,
         "crop": 9, "backbone": 6, "pretrained_vs_finetuned": 4}
 
@@ -144,6 +145,75 @@ def test_pipeline_hook_puts_the_error_before_synthesis_and_the_env_specs_check(l
     with pytest.raises(ValueError, match="views=av "):
         with_pose_noise(compose_config(["views=av", "eval.pose_noise.rot_deg=1"]), None)
     assert pose_noise_fields(compose_config(["views=av"])) == {}
+
+
+# ------------------------------------------------------------------------------------ CorruptDepth
+@pytest.fixture(scope="module")
+def lift_depth():
+    env = make_env(EnvConfig("Lift", image_size=32, render_cameras=(keys.AGENTVIEW,), horizon=50, seed=0,
+                             nvs_depth=True))
+    yield env
+    env.close()
+
+
+def test_depth_noise_is_a_cameras_and_depends_on_the_frame_alone(lift_depth):
+    """On the real Lift depth: the error grows with z^2 at the asked size, the asked share of
+    pixels reads 0, and a frame gets the same noise whatever it is batched with; 0, 0 is exact."""
+    from synih.transforms import CorruptDepth
+
+    td = lift_depth.reset()
+    exact = td[keys.AV_DEPTH]
+    assert exact.shape == (1, 32, 32) and (exact > 0).all()
+    noisy = CorruptDepth(20.0, 0.0, seed=1)._apply_transform(exact)
+    rel = (noisy - exact) / exact.square()  # N(0, 1) * sigma at 1 m
+    assert abs(rel.std().item() - 0.020) < 0.002 and not torch.equal(noisy, exact)
+    holed = CorruptDepth(0.0, 0.25, seed=1)._apply_transform(exact)
+    assert abs((holed == 0).float().mean().item() - 0.25) < 0.05 and torch.equal(holed[holed > 0], exact[holed > 0])
+    other = lift_depth.rand_step(td)["next", keys.AV_DEPTH]
+    t = CorruptDepth(5.0, 0.1, seed=1)
+    alone = t._apply_transform(exact)
+    batch = t._apply_transform(torch.stack([other, exact, exact]))  # a window: the same frame twice
+    assert torch.equal(batch[1], alone) and torch.equal(batch[2], alone) and not torch.equal(batch[0], alone)
+    assert not torch.equal(CorruptDepth(5.0, 0.1, seed=2)._apply_transform(exact), alone)
+    assert torch.equal(CorruptDepth(0.0, 0.0)._apply_transform(exact), exact)
+    for kwargs in ({"sigma_mm": -1.0}, {"sigma_mm": float("nan")}, {"sigma_mm": 1.0, "holes": 1.0}):
+        with pytest.raises(ValueError, match="CorruptDepth"):
+            CorruptDepth(**kwargs)
+
+
+def test_depth_noise_hook_reaches_the_reprojection_and_the_results(lift, lift_depth, tmp_path):
+    from torchrl.envs.transforms import Compose
+
+    from synih.pipeline import depth_noise_fields, with_depth_noise
+    from synih.transforms import CorruptDepth, DepthNoiseFactory, ReprojectAgentView, SynthesisFactory
+
+    torch.manual_seed(0)
+    nvs_dir = tmp_path / "nvs"
+    save_nvs(nvs_dir, NVSModel(NVSConfig(**{**TINY, "image_size": 16, "av_warp": True})))
+    cfg = compose_config(["views=av_synih", "eval.depth_noise.sigma_mm=5", "eval.depth_noise.holes=0.1"])
+    factory = with_depth_noise(cfg, SynthesisFactory(str(nvs_dir), {"num_steps": 1}, "cpu", out_hw=(32, 32)))
+    assert isinstance(factory, DepthNoiseFactory)
+    transform = factory()
+    assert type(transform[0]) is CorruptDepth and (transform[0].sigma_mm, transform[0].holes) == (5.0, 0.1)
+    assert type(transform[1]) is Compose and [type(t) for t in transform[1]] == [ReprojectAgentView, SynthesizeInHand]
+    env = TransformedEnv(lift_depth, transform)
+    check_env_specs(env, seed=0)
+    td = env.reset()
+    assert td[keys.IH_IMAGE].shape == (3, 32, 32) and factory.ms_per_frame() > 0
+    exact = ReprojectAgentView(16)(lift_depth.reset().select(*ReprojectAgentView(16).in_keys)).get(keys.AV_WARP)
+    assert td[keys.AV_WARP].shape == exact.shape and not torch.equal(td[keys.AV_WARP], exact)  # drawn from noisy depth
+    assert depth_noise_fields(cfg) == {"depth_noise": {"sigma_mm": 5.0, "holes": 0.1, "seed": 0}}
+    assert depth_noise_fields(compose_config(["views=av_synih"])) == {"depth_noise": {"sigma_mm": 0.0, "holes": 0.0,
+                                                                                       "seed": 0}}
+    plain = SynthesisFactory(str(nvs_dir), {}, "cpu")
+    assert with_depth_noise(compose_config(["views=av_synih"]), plain) is plain
+    with pytest.raises(ValueError, match="views=av with nvs.model.av_warp=True reads no depth"):
+        with_depth_noise(compose_config(["views=av", "eval.depth_noise.sigma_mm=5"]), None)
+    with pytest.raises(ValueError, match="av_warp=False reads no depth"):
+        with_depth_noise(compose_config(["views=av_synih", "nvs.model.av_warp=false", "eval.depth_noise.holes=0.2"]),
+                         plain)
+    with pytest.raises(KeyError, match="CorruptDepth: the env's observation spec has no agent-view depth"):
+        TransformedEnv(lift, CorruptDepth(5.0)).observation_spec  # noqa: B018
 
 
 def test_frozen_synthesizer_is_the_base_as_it_is(tmp_path):

@@ -588,8 +588,12 @@ def test_nvs_module_on_leading_dims_is_deterministic():
     assert out.shape == (2, 3, 3, 20, 24) and out.dtype == torch.uint8
     from synih.modules.nvs import frame_generators
 
-    direct = model.sample(av, T, fovy, num_steps=2, generator=frame_generators(3, av, T, fovy.reshape(6)), out_hw=(20, 24))
-    assert torch.equal(out.reshape(6, 3, 20, 24), direct)  # each frame's noise from its own seeded generator
+    gens = frame_generators(3, av, T, fovy.reshape(6))
+    # each frame sampled alone (batched kernels round differently at each batch size on some CPUs)
+    # with the noise of its own seeded generator
+    direct = torch.cat([model.sample(av[i : i + 1], T[i : i + 1], fovy[i : i + 1], num_steps=2, generator=[gens[i]],
+                                     out_hw=(20, 24)) for i in range(6)])
+    assert torch.equal(out.reshape(6, 3, 20, 24), direct)
     assert torch.equal(module(td.clone()).get(keys.IH_IMAGE), out)
     stream = NVSModule(model, num_steps=2, seed=3, out_hw=(20, 24), per_frame_noise=False)
     direct = model.sample(av, T, fovy, num_steps=2, generator=torch.Generator().manual_seed(3), out_hw=(20, 24))

@@ -31,6 +31,13 @@ def resize_depth(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(depth[rows[:, None], cols[None, :]])
 
 
+def no_reading_as_zero(depth: np.ndarray) -> np.ndarray:
+    """float32 depth with every pixel without a reading (<= 0 or non-finite) set to 0, the schema's
+    "no reading" (``obs/agentview_depth``)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
+
+
 def corrupt_depth(depth: torch.Tensor, sigma_m: float, holes: float, generator: torch.Generator) -> torch.Tensor:
     """A stereo / structured-light camera's depth from exact ``depth`` [..., H, W] metres: noise
     ``sigma_m * (z / 1 m)^2 * N(0, 1)`` (its error grows with the square of the distance), then a

@@ -226,7 +226,10 @@ def test_depth_travels_as_a_16_bit_image_feature(demos_with_depth, tmp_path):
 
     # Resized on import by nearest neighbour, so no depth between an edge and what lies behind it.
     half = tmp_path / "half.hdf5"
-    assert import_main(argv[:2] + [str(half)] + argv[3:-4] + [str(SIZE // 2), str(SIZE // 2)] + argv[-2:]) == 0
+    half_argv = [str(half) if a == str(back) else a for a in argv]
+    size_at = half_argv.index("--size")
+    half_argv[size_at + 1 : size_at + 3] = [str(SIZE // 2), str(SIZE // 2)]
+    assert import_main(half_argv) == 0
     with open_dataset(demos_with_depth) as a, open_dataset(half) as b:
         da = a.episode(a.demos[0], fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD)).obs[schema.DEPTH_FIELD.name]
         db = b.episode(b.demos[0], fields=(*schema.ALL_FIELDS, schema.DEPTH_FIELD)).obs[schema.DEPTH_FIELD.name]

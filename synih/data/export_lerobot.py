@@ -56,6 +56,7 @@ from synih import keys
 from synih.data import schema
 from synih.data.hdf5 import open_dataset
 from synih.geometry import relative_pose
+from synih.images import no_reading_as_zero
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # LeRobot's defaults, recorded in info.json
@@ -158,7 +159,7 @@ class DepthStats:
 
 def depth_to_mm(depth_m: np.ndarray, where: str) -> np.ndarray:
     """float metres [..., H, W] -> uint16 millimetres (rounded; 0 stays "no reading")."""
-    d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0.0)
+    d = no_reading_as_zero(depth_m)
     if d.max(initial=0.0) > 65.535:
         raise ValueError(f"{where}: depth up to {d.max():.1f} m, more than the 65.535 m a 16-bit millimetre PNG holds")
     return np.round(d / DEPTH_UNIT_M).astype(np.uint16)

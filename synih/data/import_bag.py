@@ -43,7 +43,7 @@ from synih.data.calibration import Calibration, load_calibration
 from synih.data.hdf5 import DemoWriter
 from synih.data.real_episode import check_import_settings, print_import_summary, real_episode, world_to_av_of
 from synih.geometry import make_se3, quat_xyzw_to_matrix
-from synih.images import resize_depth, resize_image
+from synih.images import no_reading_as_zero, resize_depth, resize_image
 
 ENCODINGS = ("rgb8", "bgr8")
 DEPTH_ENCODINGS = {"16UC1": (np.uint16, 1e-3), "32FC1": (np.float32, 1.0)}  # dtype, metres per unit
@@ -110,7 +110,7 @@ def depth_to_metres(msg, where: str) -> np.ndarray:
         raise ValueError(f"{where}: depth data {data.size} bytes, expected {h} rows of step {step} >= {dtype.itemsize * w}")
     rows = data[: h * step].reshape(h, step)[:, : dtype.itemsize * w]
     depth = np.ascontiguousarray(rows).view(dtype).reshape(h, w).astype(np.float32) * np.float32(scale)
-    return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
+    return no_reading_as_zero(depth)
 
 
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:

@@ -79,7 +79,7 @@ from synih.data.real_episode import (
 )
 from synih.data.validate import validate_dataset
 from synih.geometry import calibrate_world_to_av, make_se3, matrix_to_quat_xyzw, quat_xyzw_to_matrix
-from synih.images import resize_depth, resize_image
+from synih.images import no_reading_as_zero, resize_depth, resize_image
 
 SOURCE = "lerobot"  # env_kwargs["source"]: a real-robot recording, no simulator scene to replay
 QUAT_ORDERS = ("xyzw", "wxyz")
@@ -390,7 +390,7 @@ def depth_frames(cells: list, unit_m: float, video_hw, size, root: Path, where: 
             raise ValueError(f"{where}: frame {t}: depth {d.shape[0]}x{d.shape[1]}, but the agent-view video is"
                              f" {video_hw[0]}x{video_hw[1]}; expected the depth registered to the colour image")
         d = d.astype(np.float32) * np.float32(unit_m)
-        out.append(resize_depth(np.where(np.isfinite(d) & (d > 0), d, np.float32(0.0)), size))
+        out.append(resize_depth(no_reading_as_zero(d), size))
     return np.stack(out)
 
 

@@ -15,7 +15,8 @@ Sections (each timed, each row a median over ``--repeats`` runs after a warm-up)
    4-step CFG samplers in bf16: policy queries/s, control Hz.
 3. ``policy_train``: paper-profile dual-view FMP training steps/s (batch 256, bf16 autocast).
 4. ``pipeline``: ``python train.py profile=paper views=av_synih`` on the device with tiny step
-   counts (2 demos, 20 policy / NVS steps, 2 trials): the paper profile's code path end to end.
+   counts (2 demos, 20 policy / NVS steps, 2 trials): the paper profile's code path end to end
+   (``--pipeline-dir DIR`` keeps its data and run directory, e.g. to bring results.json back).
 
 ``--reduced`` swaps in ``profile=smoke``'s sizes (a 16 px synthesizer, a 32 px policy and env)
 and leaves out the ``torch.compile`` rows (compiling takes longer than the rest of a reduced run),
@@ -197,10 +198,13 @@ def check_policy_training(device: torch.device, reduced: bool, steps: int) -> di
 
 
 # ----------------------------------------------------------------------------- 4. pipeline smoke
-def check_pipeline(device: torch.device, reduced: bool, timeout_s: int) -> dict:
+def check_pipeline(device: torch.device, reduced: bool, timeout_s: int, keep: str | None = None) -> dict:
+    """``train.py`` end to end in a temporary directory, or in ``keep`` (its ``data/`` and ``run/``
+    stay there; models already in ``keep/data`` are reused, as train.py reuses its artifacts)."""
     with tempfile.TemporaryDirectory() as tmp:
+        work = Path(keep) if keep else Path(tmp)
         args = [sys.executable, "train.py", "views=av_synih", "logger=none", f"device={device}", "threads=2",
-                f"data.root={tmp}/data", f"hydra.run.dir={tmp}/run"]
+                f"data.root={work}/data", f"hydra.run.dir={work}/run"]
         if reduced:
             args += ["profile=smoke"]
         else:
@@ -211,7 +215,7 @@ def check_pipeline(device: torch.device, reduced: bool, timeout_s: int) -> dict:
         t0 = time.perf_counter()
         out = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s)
         wall = time.perf_counter() - t0
-        result_file = Path(tmp) / "run" / "results.json"
+        result_file = work / "run" / "results.json"
         result = json.loads(result_file.read_text()) if result_file.is_file() else None
     ok = out.returncode == 0 and result is not None
     print(f"[gpu_check] pipeline {'ok' if ok else 'FAILED'} in {wall:.0f} s", flush=True)
@@ -253,6 +257,9 @@ def main(argv=None) -> dict:
     p.add_argument("--queries", type=int, default=None, help="policy queries per closed-loop row (default 16, reduced 2)")
     p.add_argument("--steps", type=int, default=None, help="timed policy training steps (default 10, reduced 2)")
     p.add_argument("--pipeline-timeout", type=int, default=300)
+    p.add_argument("--pipeline-dir", default=None,
+                   help="keep the pipeline run's data/ and run/ (results.json, logs) here; models already in its"
+                        " data/ are reused (default: a temporary directory, everything built)")
     p.add_argument("--out", default="gpu_check.json")
     args = p.parse_args(argv)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
@@ -276,7 +283,7 @@ def main(argv=None) -> dict:
     if "policy_train" in sections:
         result["policy_train"] = check_policy_training(device, r, args.steps or (2 if r else 10))
     if "pipeline" in sections:
-        result["pipeline"] = check_pipeline(device, r, args.pipeline_timeout)
+        result["pipeline"] = check_pipeline(device, r, args.pipeline_timeout, args.pipeline_dir)
     result["wall_s"] = time.perf_counter() - t0
     from synih.files import write_json
 

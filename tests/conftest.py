@@ -1,13 +1,23 @@
-"""Test-wide settings (headless EGL rendering by default, one torch thread: 2 shared cores) and the
-tiny models several test modules build (``from conftest import ...``)."""
+"""Test-wide settings (headless EGL rendering by default, one torch thread: 2 shared cores), the
+tiny models several test modules build (``from conftest import ...``) and the smoke pipeline's
+run that the end-to-end tests start from (``smoke_run``)."""
 
+import dataclasses
+import json
 import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports robosuite/mujoco
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def pytest_configure(config):
@@ -58,3 +68,56 @@ def tiny_synthesis():
     cfg = NVSConfig(**{**tiny_config().to_dict(), "latent": "pixel", "image_size": 16, "unet_channels": (32, 64),
                        "unet_attention": (False, True)})
     return SynthesizeInHand(NVSModule(NVSModel(cfg), num_steps=1, seed=0))
+
+
+def train_cli(*overrides, cwd=ROOT, stderr=False, timeout=1500):
+    """``python train.py profile=smoke logger=none threads=1 *overrides`` in a subprocess, asserted to
+    exit 0; its stdout, or (stdout, stderr) with ``stderr``."""
+    out = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", "threads=1", *overrides],
+                         cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return (out.stdout, out.stderr) if stderr else out.stdout
+
+
+@dataclasses.dataclass(frozen=True)
+class SmokeRun:
+    """One ``python train.py profile=smoke`` run (Lift, ``views=av_synih``): its data root (the
+    demonstrations, their reprojection, the synthesizer, both policies, the AV-only evaluation),
+    its run directory and what it printed."""
+
+    data: Path
+    run: Path
+    stdout: str
+    stderr: str
+
+    @property
+    def results(self) -> dict:
+        return json.loads((self.run / "results.json").read_text())
+
+    def copy_data(self, dst: Path, without: tuple[str, ...] = ()) -> str:
+        """Copy the data root to ``dst``, less the artifact kinds in ``without`` (e.g. ``("policy",
+        "eval")`` to have the policies trained again); its models stay valid there, since their keys
+        hold the demonstrations' content, not their path. Returns the ``data.root=`` override."""
+        shutil.copytree(self.data, dst, ignore=shutil.ignore_patterns("*.lock"))
+        for kind in without:
+            shutil.rmtree(dst / "artifacts" / kind)
+        return f"data.root={dst}"
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory) -> SmokeRun:
+    """The smoke pipeline run once for the session, so the end-to-end tests start from its models
+    instead of collecting and training the same ones again; built under a lock in the session's
+    temporary root, which pytest-xdist's workers share."""
+    from synih.artifacts import file_lock
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    root = shared / "smoke_run"
+    with file_lock(shared / "smoke_run.lock", "the session's smoke run"):
+        if not (root / "stderr.txt").exists():
+            out, err = train_cli(f"data.root={root / 'data'}", f"hydra.run.dir={root / 'run'}", stderr=True)
+            (root / "stdout.txt").write_text(out)
+            (root / "stderr.txt").write_text(err)  # written last: the run is complete
+    return SmokeRun(data=root / "data", run=root / "run", stdout=(root / "stdout.txt").read_text(),
+                    stderr=(root / "stderr.txt").read_text())

@@ -339,6 +339,14 @@ def test_reset_to_state_reproduces_observation(lift):
     np.testing.assert_allclose(replay[keys.T_AV_IH].numpy(), last[keys.T_AV_IH].numpy(), atol=1e-5)
     _assert_cheap_render(lift)
     assert 'offsamples="0"' not in lift.model_xml(), "a render setting leaked into the saved MJCF"
+    sim = lift.robosuite_env.sim
+    for _ in range(3):  # elsewhere in the same model, then the next demo of the same MJCF
+        lift.robosuite_env.step(np.ones(lift.action_spec.shape))
+    assert not torch.equal(lift.reset_to_state(lift.get_state())[keys.EEF_POS], replay[keys.EEF_POS])
+    again = lift.reset_to_state(state, model_file=xml)
+    assert lift.robosuite_env.sim is sim  # not rebuilt
+    for key in (keys.AV_IMAGE, keys.IH_IMAGE, keys.EEF_POS, keys.T_AV_IH):
+        assert torch.equal(again[key], replay[key]), key
     with pytest.raises(ValueError, match="reset_to_state"):
         lift.reset_to_state(state[:-1])
 

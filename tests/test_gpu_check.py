@@ -14,10 +14,12 @@ def _gpu_check():
 
 
 @pytest.mark.slow
-def test_reduced_check_measures_every_section_and_names_the_card(tmp_path, capsys):
-    out = tmp_path / "gpu_check.json"
+def test_reduced_check_measures_every_section_and_names_the_card(smoke_run, tmp_path, capsys):
+    out, pipeline = tmp_path / "gpu_check.json", tmp_path / "pipeline"
+    smoke_run.copy_data(pipeline / "data")  # the pipeline section runs end to end on the session's smoke models
     # the smoke pipeline's ceiling is for a hung run, not a time limit: a busy machine takes minutes
-    result = _gpu_check().main(["--reduced", "--device", "cpu", "--out", str(out), "--pipeline-timeout", "1800"])
+    result = _gpu_check().main(["--reduced", "--device", "cpu", "--out", str(out), "--pipeline-timeout", "1800",
+                                "--pipeline-dir", str(pipeline)])
     printed = capsys.readouterr().out
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["card"].startswith("CPU") and f"GPU check on {result['card']}" in printed
@@ -36,6 +38,7 @@ def test_reduced_check_measures_every_section_and_names_the_card(tmp_path, capsy
     assert pipe["ok"], pipe["tail"]
     assert "profile=smoke" in pipe["command"] and "views=av_synih" in pipe["command"]
     assert "| pipeline smoke | profile=smoke views=av_synih | ok |" in printed
+    assert json.loads((pipeline / "run" / "results.json").read_text())["success"] == pipe["success"]
 
 
 def test_unknown_section_is_refused(capsys):

@@ -1,6 +1,7 @@
 """End to end: `python train.py profile=smoke` collects, trains NVS and both policies, evaluates,
 and writes a valid results.json; a second run reuses every cached artifact; another view config
-evaluates on the same seeds."""
+evaluates on the same seeds. The session's smoke run (``smoke_run``) is the first run; the other
+tests start from a copy of its data root, so each trains only what it is about."""
 
 import json
 import subprocess
@@ -8,18 +9,16 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, train_cli
 
-ROOT = Path(__file__).resolve().parents[1]
 # nvs=small reading the agent view itself (and its crop) instead of its reprojection: what a prior,
 # on-policy rounds and a finer agent view train on
 AGENT_VIEW = ("nvs.model.av_warp=false", "nvs.model.av_source_size=0", "nvs.model.av_crop=0.36")
 
 
-def _train(*overrides, cwd=ROOT, stderr=False):
-    out = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", "threads=1", *overrides],
-                         cwd=cwd, capture_output=True, text=True, timeout=1500)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    return (out.stdout, out.stderr) if stderr else out.stdout
+def _synthesizer(run_dir) -> str:
+    """The artifact name of the synthesizer a ``stage=nvs`` run trained or reused."""
+    return Path(json.loads((run_dir / "nvs_metrics.json").read_text())["model"]).parent.name
 
 
 NOISE = ("robosuite_models", "mink-based", "gymnasium is not installed", "gym is installed", "private macro file",
@@ -73,16 +72,15 @@ def test_the_synthesizers_of_the_agent_view_keep_the_artifact_keys_they_had_befo
 
 
 @pytest.mark.slow
-def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
-    data = f"data.root={tmp_path / 'data'}"
-    first, first_err = _train(data, f"hydra.run.dir={tmp_path / 'run1'}", stderr=True)
+def test_smoke_pipeline_results_cache_and_shared_seeds(smoke_run, tmp_path):
+    first, first_err = smoke_run.stdout, smoke_run.stderr
     assert not [n for n in NOISE if n in first + first_err]  # a quiet start: no library announcements
     for bar in ("eval lift av_synih", "eval lift AV-only"):  # a progress bar for each evaluation
         assert f"{bar}: 100%" in first_err, first_err[-2000:]
     for stage in ("[collect] 3 demos", "[nvs] trained", "[policy] trained agentview+robot0_eye_in_hand fmp",
                   "[policy] trained agentview fmp"):
         assert stage in first, first
-    res = json.loads((tmp_path / "run1" / "results.json").read_text())
+    res = smoke_run.results
     assert res["task"] == "lift" and res["views"] == "av_synih" and res["backbone"] == "fmp"
     assert res["protocol"] == "direct" and set(res["protocols"]) == {"direct", "two_stage"}
     assert res["seeds"] == [0, 1] and len(res["success"]) == 2 and all(len(r) == 2 for r in res["success"])
@@ -90,18 +88,19 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
     assert 0.0 <= res["success_rate_mean"] <= 1.0 and res["success_rate_std"] >= 0.0
     assert {"psnr", "ssim", "ms_per_frame"} <= set(res["nvs"]) and res["nvs"]["ms_per_frame"] > 0
     assert res["nvs"]["model"]["av_warp"] is True  # the default synthesizer reads the reprojected agent view
-    assert (tmp_path / "data" / "artifacts" / "nvs" / res["nvs"]["artifact"] / "nvs").is_dir()
+    assert (smoke_run.data / "artifacts" / "nvs" / res["nvs"]["artifact"] / "nvs").is_dir()
     two = res["protocols"]["two_stage"]
     assert two["recoveries"] == sum(a == 0 and d == 1 for ra, rd in zip(two["av_only"]["success"], res["success"])
                                     for a, d in zip(ra, rd))
 
-    second = _train(data, f"hydra.run.dir={tmp_path / 'run2'}")
+    data = smoke_run.copy_data(tmp_path / "data")
+    second = train_cli(data, f"hydra.run.dir={tmp_path / 'run2'}")
     assert "trained" not in second, second
     assert second.count("reusing") >= 4
 
     assert "[eval] reusing" in second  # the two-stage protocol's AV-only evaluation ran once
 
-    third = _train(data, "views=av", f"hydra.run.dir={tmp_path / 'run3'}")
+    third = train_cli(data, "views=av", f"hydra.run.dir={tmp_path / 'run3'}")
     assert "trained" not in third  # the AV-only policy was built for the two-stage protocol
     assert "[eval] reusing" in third  # and evaluated on these seeds (no videos on smoke)
     av = json.loads((tmp_path / "run3" / "results.json").read_text())
@@ -114,17 +113,19 @@ def test_smoke_pipeline_results_cache_and_shared_seeds(tmp_path):
 
 
 @pytest.mark.slow
-def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(tmp_path):
+def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(smoke_run, tmp_path):
     """`--multirun views=av,av_gtih,av_synih`: the jobs run one after the other in one process and
-    train each model once (AV policy, dual-view policy, NVS), evaluate the same seeds, record a
-    video each; `python -m synih.report` gathers them into one table and chart."""
+    train each policy once (the AV policy, the dual-view policy av_gtih and av_synih share; here on
+    the smoke run's demonstrations and synthesizer), evaluate the same seeds, record a video each;
+    `python -m synih.report` gathers them into one table and chart."""
     sweep = tmp_path / "sweep"
+    data = smoke_run.copy_data(tmp_path / "data", without=("policy", "eval"))
     out = subprocess.run([sys.executable, "train.py", "--multirun", "profile=smoke", "logger=none", "threads=1",
-                          "views=av,av_gtih,av_synih", "eval.videos=1", f"data.root={tmp_path / 'data'}",
-                          f"hydra.sweep.dir={sweep}"], cwd=ROOT, capture_output=True, text=True, timeout=1500)
+                          "views=av,av_gtih,av_synih", "eval.videos=1", data, f"hydra.sweep.dir={sweep}"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=1500)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     log = out.stdout
-    assert log.count("[collect] 3 demos") == 1 and log.count("[nvs] trained") == 1, log
+    assert "[collect] reusing" in log and "[nvs] trained" not in log, log
     assert log.count("[policy] trained") == 2, log  # av, then the dual view shared by av_gtih and av_synih
     assert "job 1/3 eval lift av" in out.stderr and "job 3/3 eval lift av_synih" in out.stderr  # the sweep's position
     runs = {r["views"]: r for r in (json.loads(p.read_text()) for p in sorted(sweep.glob("*/results.json")))}
@@ -143,9 +144,10 @@ def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(tmp
 
 
 @pytest.mark.slow
-def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(tmp_path):
+def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(smoke_run, tmp_path):
     """Two smoke jobs at once on one data root (collection and models shared under locks), each
-    with the trials it gets when it runs alone on a root of its own."""
+    with the trials it gets when it runs alone on a root of its own (the session's smoke run,
+    which trained and evaluated the same AV policy)."""
     sweep = tmp_path / "sweep"
     out = subprocess.run([sys.executable, "train.py", "--multirun", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
                           "profile=smoke", "logger=none", "task=lift", "views=av,av_gtih",
@@ -158,29 +160,26 @@ def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(
     assert max(started) < min(finished)  # both ran at the same time
     shared = [json.loads((sweep / str(i) / "results.json").read_text()) for i in (0, 1)]
     assert [r["views"] for r in shared] == ["av", "av_gtih"]
-    _train("views=av", f"data.root={tmp_path / 'alone'}", f"hydra.run.dir={tmp_path / 'alone-run'}")
-    alone = json.loads((tmp_path / "alone-run" / "results.json").read_text())
+    alone = smoke_run.results["protocols"]["two_stage"]["av_only"]
     assert shared[0]["success"] == alone["success"]  # the same trials as on a machine of its own
     from safetensors.torch import load_file
 
     from synih.artifacts import find
 
     weights = [load_file(find(root / "artifacts", "policy", cameras=["agentview"])[0] / "policy" / "model.safetensors")
-               for root in (tmp_path / "shared", tmp_path / "alone")]
+               for root in (tmp_path / "shared", smoke_run.data)]
     assert weights[0].keys() == weights[1].keys() and all((weights[0][k] == weights[1][k]).all() for k in weights[0])
-    record = json.loads((find(tmp_path / "alone" / "artifacts", "policy")[0] / "policy" / "task.json").read_text())
+    record = json.loads((find(smoke_run.data / "artifacts", "policy")[0] / "policy" / "task.json").read_text())
     assert record == {"task": "lift", "env_name": "Lift", "robot": "Panda"}  # where deployment runs it
 
 
 @pytest.mark.slow
-def test_policy_trained_on_synthesized_in_hand_views_is_an_artifact_of_its_own(tmp_path):
+def test_policy_trained_on_synthesized_in_hand_views_is_an_artifact_of_its_own(smoke_run, tmp_path):
     """policy.train.synth_ih_prob > 0: the synthesizer renders every training frame once (cached
     beside the buffer), the dual-view policy trains on them and gets its own hash; the AV-only
     policy and the synthesizer are shared with the paper's run; 0 leaves hashes unchanged."""
-    data = f"data.root={tmp_path / 'data'}"
-    base = _train(data, "views=av_gtih", f"hydra.run.dir={tmp_path / 'run0'}")
-    assert "[policy] trained agentview+robot0_eye_in_hand fmp" in base
-    out = _train(data, "views=av_synih", "policy.train.synth_ih_prob=1.0", "results.arm=cotrain",
+    data = smoke_run.copy_data(tmp_path / "data")
+    out = train_cli(data, "views=av_synih", "policy.train.synth_ih_prob=1.0", "results.arm=cotrain",
                  f"hydra.run.dir={tmp_path / 'run1'}")
     assert "synthesized in-hand training frames" in out and "[policy] trained agentview+robot0_eye_in_hand-synth1 fmp" in out
     synth = list((tmp_path / "data").glob("lift/demos.buffer/synth/*/train/meta.json"))
@@ -189,29 +188,31 @@ def test_policy_trained_on_synthesized_in_hand_views_is_an_artifact_of_its_own(t
 
     policies = find(tmp_path / "data" / "artifacts", "policy", cameras=["agentview", "robot0_eye_in_hand"])
     assert len(policies) == 2  # the paper's dual-view policy and the co-trained one
-    again = _train(data, "views=av_gtih", "policy.train.synth_ih_prob=0.0", f"hydra.run.dir={tmp_path / 'run2'}")
+    again = train_cli(data, "views=av_gtih", "policy.train.synth_ih_prob=0.0", f"hydra.run.dir={tmp_path / 'run2'}")
     assert "[policy] trained" not in again and "[nvs] trained" not in again  # 0 is the default: the paper's policy
     res = json.loads((tmp_path / "run1" / "results.json").read_text())
     assert res["views"] == "av_synih" and res["errors"] == []
 
 
 @pytest.mark.slow
-def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_trained_policy(tmp_path):
-    """`stage=curve` keeps the checkpoints it is told to, without changing the policy's cache key,
-    and evaluates each one's EMA weights on the evaluation's seeds; the last point is the policy
-    that `stage=eval` evaluates (same trials), and the report tables and plots the curve."""
-    data, results = f"data.root={tmp_path / 'data'}", f"results.dir={tmp_path / 'results'}"
-    out = _train(data, results, "views=av_gtih", "stage=curve", "policy.train.keep_checkpoints=5",
+def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_trained_policy(smoke_run, tmp_path):
+    """`stage=curve` keeps the checkpoints it is told to, without changing the policy's cache key
+    (the smoke run's dual-view policy is reused), and evaluates each one's EMA weights on the
+    evaluation's seeds; the last point is the policy that `stage=eval` evaluates (same trials), and
+    the report tables and plots the curve."""
+    data, results = smoke_run.copy_data(tmp_path / "data"), f"results.dir={tmp_path / 'results'}"
+    out = train_cli(data, results, "views=av_gtih", "stage=curve", "policy.train.keep_checkpoints=5",
                  f"hydra.run.dir={tmp_path / 'curve'}")
     curve = json.loads((tmp_path / "curve" / "curve.json").read_text())
     assert curve["kind"] == "learning_curve" and (curve["task"], curve["views"]) == ("lift", "av_gtih")
     assert [p["step"] for p in curve["points"]] == [10, 20]  # smoke: checkpoint_every 10, 20 steps
     assert curve["seeds"] == [0, 1] and all(len(p["success"]) == 2 and len(p["success"][0]) == 2 for p in curve["points"])
+    assert "[policy] reusing" in out and "trained" not in out  # keep_checkpoints is not in the key
     assert "[curve] step 10:" in out and (tmp_path / "curve" / "curve.png").stat().st_size > 0
     assert json.loads((tmp_path / "results" / "curves" / "smoke" / "lift" / "av_gtih.json").read_text()) == curve
 
-    evaluated = _train(data, "views=av_gtih", "stage=eval", f"hydra.run.dir={tmp_path / 'eval'}")
-    assert "[policy] reusing" in evaluated and "trained" not in evaluated  # keep_checkpoints is not in the key
+    evaluated = train_cli(data, "views=av_gtih", "stage=eval", f"hydra.run.dir={tmp_path / 'eval'}")
+    assert "[policy] reusing" in evaluated and "trained" not in evaluated
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert res["success"] == curve["points"][-1]["success"]
 
@@ -223,7 +224,7 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
 
 
 @pytest.mark.slow
-def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
+def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(smoke_run, tmp_path):
     """`nvs.pretrain.tasks`: a synthesizer trained on other tasks' demonstrations (its own cached
     artifact), then adapted to the target task by LoRA or full fine-tuning; a second adaptation
     reuses the prior; each stage=nvs run records its held-out metrics, which the report tables;
@@ -233,15 +234,15 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
     from synih.artifacts import find
     from synih.modules.nvs import load_nvs
 
-    data = f"data.root={tmp_path / 'data'}"
-    assert "[collect] 3 demos" in _train(data, "stage=collect", "task=can", f"hydra.run.dir={tmp_path / 'can'}")
+    data = smoke_run.copy_data(tmp_path / "data")  # its Lift demonstrations are the target's
+    assert "[collect] 3 demos" in train_cli(data, "stage=collect", "task=can", f"hydra.run.dir={tmp_path / 'can'}")
     prior = ["stage=nvs", "nvs.pretrain.tasks=[can]", "nvs.pretrain.num_steps=10", *AGENT_VIEW]
-    lora = _train(data, *prior, "nvs.train.finetune=lora", "nvs.train.lora_rank=4", "nvs.train.lora_alpha=8",
+    lora = train_cli(data, *prior, "nvs.train.finetune=lora", "nvs.train.lora_rank=4", "nvs.train.lora_alpha=8",
                   f"hydra.run.dir={tmp_path / 'lora'}")
     assert "[nvs] trained the small prior on can" in lora and "[nvs] trained small on lift" in lora
-    full = _train(data, *prior, "nvs.train.num_demos=1", f"hydra.run.dir={tmp_path / 'full'}")
+    full = train_cli(data, *prior, "nvs.train.num_demos=1", f"hydra.run.dir={tmp_path / 'full'}")
     assert "[nvs] reusing the prior" in full and "[nvs] trained small on lift" in full
-    as_is = _train(data, *prior, "++nvs.frozen=true", f"hydra.run.dir={tmp_path / 'as_is'}")
+    as_is = train_cli(data, *prior, "++nvs.frozen=true", f"hydra.run.dir={tmp_path / 'as_is'}")
     assert "[nvs] reusing the prior" in as_is and "trained" not in as_is
 
     root = tmp_path / "data" / "artifacts"
@@ -275,31 +276,31 @@ def test_multi_task_prior_is_trained_once_and_adapted_to_each_target(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and_acts_through_the_env(tmp_path):
+def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and_acts_through_the_env(smoke_run,
+                                                                                                     tmp_path):
     """nvs.model.av_source_size: the demonstrations are re-rendered once at that size for the
     synthesizer's training; at evaluation the env renders the agent view a second time at it; the
     policies are the paper's own (shared, not retrained) and the synthesized image the policy's
-    size; 0 keeps the default synthesizer's key."""
-    data = f"data.root={tmp_path / 'data'}"
-    base = _train(data, *AGENT_VIEW, f"hydra.run.dir={tmp_path / 'base'}")
-    out = _train(data, *AGENT_VIEW, "nvs.model.av_source_size=64", f"hydra.run.dir={tmp_path / 'fine'}")
+    size (that 0 keeps the default synthesizer's key is the hash test's above)."""
+    data = smoke_run.copy_data(tmp_path / "data")
+    base = train_cli(data, *AGENT_VIEW, "stage=nvs", f"hydra.run.dir={tmp_path / 'base'}")
+    out = train_cli(data, *AGENT_VIEW, "nvs.model.av_source_size=64", f"hydra.run.dir={tmp_path / 'fine'}")
     assert "[nvs] rendered 3 demonstrations at 64 px" in out and "[nvs] trained small on lift" in out
     assert "[policy] trained" not in out and out.count("[policy] reusing") == 2
     res = json.loads((tmp_path / "fine" / "results.json").read_text())
     assert res["nvs"]["model"]["av_source_size"] == 64 and res["errors"] == []
-    assert res["nvs"]["artifact"] != json.loads((tmp_path / "base" / "results.json").read_text())["nvs"]["artifact"]
+    assert res["nvs"]["artifact"] != _synthesizer(tmp_path / "base")
     assert res["nvs"]["psnr"] > 0 and res["nvs"]["ms_per_frame"] > 0
     rendered = tmp_path / "data" / "lift" / "demos.64px.hdf5"
     from synih.data.hdf5 import open_dataset
 
     with open_dataset(rendered) as r:
         assert r.episode(r.demos[0]).obs["obs/agentview_image"].shape[1:] == (64, 64, 3)
-    again = _train(data, *AGENT_VIEW, "nvs.model.av_source_size=64", "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
+    again = train_cli(data, *AGENT_VIEW, "nvs.model.av_source_size=64", "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
     assert "[nvs] reusing" in again and "rendered" not in again
-    assert "trained" not in _train(data, *AGENT_VIEW, "nvs.model.av_source_size=0", f"hydra.run.dir={tmp_path / 'zero'}")
     assert "[nvs] trained" in base
     warp = ["nvs.model.av_source_size=64", "nvs.model.av_warp=true", "nvs.model.av_crop=0"]
-    out = _train(data, *warp, f"hydra.run.dir={tmp_path / 'warp'}")  # reprojected from the env's depth at evaluation
+    out = train_cli(data, *warp, f"hydra.run.dir={tmp_path / 'warp'}")  # reprojected from the env's depth at evaluation
     assert "[nvs] reprojected" in out and "[nvs] trained small on lift" in out and "[policy] trained" not in out
     res = json.loads((tmp_path / "warp" / "results.json").read_text())
     assert res["nvs"]["model"]["av_warp"] is True and res["errors"] == [] and res["nvs"]["psnr"] > 0
@@ -307,31 +308,31 @@ def test_a_synthesizer_reading_a_finer_agent_view_trains_on_rerendered_demos_and
 
 
 @pytest.mark.slow
-def test_an_onpolicy_round_trains_the_synthesizer_further_on_the_trials_the_policy_drives(tmp_path):
+def test_an_onpolicy_round_trains_the_synthesizer_further_on_the_trials_the_policy_drives(smoke_run, tmp_path):
     """nvs.onpolicy.rounds=1: the paper's dual-view policy acts on round 0's synthesized view on
     fresh seeds with the real in-hand camera rendered; round 0's synthesizer then trains further
     on the demonstrations plus those frames and is the one evaluated; the policies are shared and
     a second run reuses the frames and the synthesizer."""
-    data = f"data.root={tmp_path / 'data'}"
-    base = _train(data, *AGENT_VIEW, f"hydra.run.dir={tmp_path / 'base'}")
+    data = smoke_run.copy_data(tmp_path / "data")
+    base = train_cli(data, *AGENT_VIEW, "stage=nvs", f"hydra.run.dir={tmp_path / 'base'}")
     rounds = (*AGENT_VIEW, "nvs.onpolicy.rounds=1", "nvs.onpolicy.trials=2", "nvs.onpolicy.num_steps=4")
-    out = _train(data, *rounds, "eval.videos=1", f"hydra.run.dir={tmp_path / 'round1'}")
+    out = train_cli(data, *rounds, "eval.videos=1", f"hydra.run.dir={tmp_path / 'round1'}")
     assert "[nvs] on-policy round 1: 2 trials" in out and "[nvs] round 1: trained" in out
     assert "[policy] trained" not in out and out.count("[policy] reusing") >= 2
     from synih.artifacts import find
 
     (collected,) = find(tmp_path / "data" / "artifacts", "nvs_onpolicy")
     spec = json.loads((collected / "spec.json").read_text())
-    first = json.loads((tmp_path / "base" / "results.json").read_text())
-    assert spec["synthesizer"] == first["nvs"]["artifact"] and spec["seeds"] == [1_000_000, 1_000_001]
+    first = _synthesizer(tmp_path / "base")
+    assert spec["synthesizer"] == first and spec["seeds"] == [1_000_000, 1_000_001]
     assert spec["env"]["seed"] == 1_000_000  # not the evaluation's scene
     trials = json.loads((collected / "trials.json").read_text())
     res = json.loads((tmp_path / "round1" / "results.json").read_text())
-    (trained,) = find(tmp_path / "data" / "artifacts", "nvs", base=first["nvs"]["artifact"])
-    assert res["nvs"]["artifact"] == trained.name != first["nvs"]["artifact"]
+    (trained,) = find(tmp_path / "data" / "artifacts", "nvs", base=first)
+    assert res["nvs"]["artifact"] == trained.name != first
     assert json.loads((trained / "spec.json").read_text())["onpolicy_frames"] == [collected.name]
     assert trials["frames"] == sum(t["frames"] for t in trials["trials"]) > 2
     assert res["errors"] == [] and res["nvs"]["closed_loop"]["psnr"] > 0
-    again = _train(data, *rounds, "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
+    again = train_cli(data, *rounds, "stage=nvs", f"hydra.run.dir={tmp_path / 'again'}")
     assert "[nvs] reusing" in again and "on-policy round" not in again and "trained" not in again
     assert "[nvs] trained" in base

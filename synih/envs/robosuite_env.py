@@ -184,6 +184,7 @@ class RobosuiteEnv(EnvBase):
             cam: _float32([np.deg2rad(sim.model.cam_fovy[sim.model.camera_name2id(cam)])]) for cam in keys.CAMERAS
         }
         self._elapsed = 0
+        self._replayed_model: str | None = None  # the model_file the sim was last rebuilt from
         self._make_specs()
 
     # ---------------------------------------------------------------- specs
@@ -276,6 +277,7 @@ class RobosuiteEnv(EnvBase):
         self.robosuite_env.reset()
         render.apply_render_quality(self.robosuite_env.sim, cheap=self.config.cheap_render)  # new context?
         self._elapsed = 0
+        self._replayed_model = None  # a hard reset builds the env's own model again
         out = self._observe()
         out.update(self.full_done_spec.zero())
         return out
@@ -321,13 +323,18 @@ class RobosuiteEnv(EnvBase):
 
     def reset_to_state(self, state: np.ndarray, model_file: str | None = None) -> TensorDictBase:
         """Set the sim to a flattened ``state`` (optionally rebuilt from ``model_file`` first, as
-        robomimic replays demos) and return the observation tensordict with done flags cleared."""
+        robomimic replays demos) and return the observation tensordict with done flags cleared.
+        A ``model_file`` the sim was last rebuilt from is not rebuilt again (the sim's data is
+        reset instead): a task's demonstrations mostly share one, and a rebuild with its new GL
+        context costs seconds."""
         rs = self.robosuite_env
         self.activate_render_context()
-        if model_file is not None:
+        if model_file is not None and model_file != self._replayed_model:
             rs.reset_from_xml_string(rs.edit_model_xml(model_file))
-            rs.sim.reset()
             render.apply_render_quality(rs.sim, cheap=self.config.cheap_render)
+            self._replayed_model = model_file
+        if model_file is not None:
+            rs.sim.reset()
         state = np.asarray(state, dtype=np.float64)
         expected = (rs.sim.get_state().flatten().shape[0],)
         if state.shape != expected:

@@ -752,3 +752,14 @@ def test_parallel_collection_and_rerender_match_in_process(demos, tmp_path):
                 np.testing.assert_allclose(eb.obs[f.name], ea.obs[f.name], rtol=0, atol=1e-6, err_msg=f.name)
             for f in schema.IMAGE_FIELDS:
                 _assert_images_close(eb.obs[f.name], ea.obs[f.name], f"{n} {f.name}")
+
+
+def test_replay_bench_times_both_rebuild_arms_on_the_same_frames(demos, capsys):
+    """bench/replay_speed.py: a rebuild at every demonstration against one when the MJCF changes,
+    each demonstration of the same file (it exits if the two arms' frames differ)."""
+    import bench_scripts
+
+    rows = bench_scripts.load("replay_speed").main([str(demos), "--demos", "2", "--repeats", "1"])
+    assert [r["replay"] for r in rows] == ["rebuild every demonstration", "rebuild when the MJCF changes"]
+    assert rows[0]["speedup"] == pytest.approx(1.0) and all(r["s_per_demo"] > 0 for r in rows)
+    assert "| rebuild when the MJCF changes |" in capsys.readouterr().out

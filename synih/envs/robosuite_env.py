@@ -325,8 +325,8 @@ class RobosuiteEnv(EnvBase):
         """Set the sim to a flattened ``state`` (optionally rebuilt from ``model_file`` first, as
         robomimic replays demos) and return the observation tensordict with done flags cleared.
         A ``model_file`` the sim was last rebuilt from is not rebuilt again (the sim's data is
-        reset instead): a task's demonstrations mostly share one, and a rebuild with its new GL
-        context costs seconds."""
+        reset instead): a task's demonstrations often share one (Lift's do), and a rebuild with its
+        new GL context costs about a second (``bench/replay_speed.py``)."""
         rs = self.robosuite_env
         self.activate_render_context()
         if model_file is not None and model_file != self._replayed_model:

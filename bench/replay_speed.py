@@ -27,13 +27,13 @@ from synih.envs import make_env
 
 
 def replay(env, episodes, rebuild_each: bool) -> tuple[float, torch.Tensor]:
-    """Seconds to replay ``episodes`` and the last frame's agent view."""
-    start = time.perf_counter()
+    """Seconds to replay ``episodes`` and every frame's agent view [frames, 3, H, W]."""
+    start, frames = time.perf_counter(), []
     for i, ep in enumerate(episodes):
-        xml = ep.model_file + (f"<!-- replay {time.perf_counter_ns()} {i} -->" if rebuild_each else "")
+        xml = ep.model_file + (f"<!-- replay {i} -->" if rebuild_each else "")  # never the plain one loaded last
         for t, state in enumerate(ep.states):
-            out = env.reset_to_state(state, model_file=xml if t == 0 else None)
-    return time.perf_counter() - start, out[keys.AV_IMAGE]
+            frames.append(env.reset_to_state(state, model_file=xml if t == 0 else None)[keys.AV_IMAGE])
+    return time.perf_counter() - start, torch.stack(frames)
 
 
 def main(argv=None) -> list[dict]:
@@ -49,7 +49,7 @@ def main(argv=None) -> list[dict]:
         env = make_env(env_config_from_env_args(src.env_args, int(src.image_hw[0])))
     frames = sum(len(ep.states) for ep in episodes)
     try:
-        replay(env, episodes[:1], rebuild_each=True)  # warm-up: the first rebuild, GL context, caches
+        replay(env, episodes[:1], rebuild_each=False)  # warm-up: the first rebuild, GL context, caches
         times = {True: [], False: []}
         last = {}
         for _ in range(args.repeats):

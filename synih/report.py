@@ -310,6 +310,17 @@ def arms_chart(rows: list[dict], path: Path) -> None:
     grouped_bars(*arms_bars(rows), path, title="acting on synthesized in-hand views from the first step, per arm")
 
 
+def series_colors(n: int) -> list:
+    """``n`` bar colours, distinct up to 40: matplotlib's default cycle (``None``) up to its 10
+    colours, beyond that tab20 then tab20b (an arms chart has a series per arm), then repeating."""
+    import matplotlib.pyplot as plt
+
+    if n <= 10:
+        return [None] * n
+    palette = [*plt.get_cmap("tab20").colors, *plt.get_cmap("tab20b").colors]
+    return [palette[i % len(palette)] for i in range(n)]
+
+
 def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, str], tuple[float, float]],
                  path: Path, ylabel: str = "success rate", title: str | None = None,
                  ylim: tuple[float, float] | None = (0, 1.05)) -> None:
@@ -323,12 +334,15 @@ def grouped_bars(groups: list[str], series: list[str], values: dict[tuple[str, s
     import numpy as np
 
     width = 0.8 / max(len(series), 1)
-    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(groups), 3.6))
+    # Tall enough for one legend line per series.
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(groups), max(3.6, 0.8 + 0.2 * len(series))))
+    colors = series_colors(len(series))
     x = np.arange(len(groups))
     for i, label in enumerate(series):
         means = [values.get((g, label), (np.nan, 0.0))[0] for g in groups]
         stds = [values.get((g, label), (np.nan, 0.0))[1] for g in groups]
-        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=label)
+        ax.bar(x + (i - (len(series) - 1) / 2) * width, means, width, yerr=stds, capsize=3, label=label,
+               color=colors[i])
     ax.set_xticks(x, groups)
     if ylim is not None:
         ax.set_ylim(*ylim)

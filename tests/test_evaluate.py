@@ -206,6 +206,16 @@ def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
         main([str(tmp_path), "--arms", "paper"])
 
 
+def test_series_colors_stay_distinct_past_the_default_cycle():
+    """An arms chart has a bar series per arm; past matplotlib's 10 colours each keeps its own."""
+    from synih.report import series_colors
+
+    assert series_colors(3) == [None, None, None]  # the default cycle, as every smaller chart draws
+    for n in (11, 23, 40):
+        assert len(set(series_colors(n))) == n
+    assert len(series_colors(41)) == 41
+
+
 def test_consistency_names_each_way_a_sweep_is_not_one_experiment():
     from synih.report import check_consistency
 

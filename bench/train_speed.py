@@ -59,10 +59,11 @@ def policy_trainer(variant: str, tmp: str):
 
     from synih.modules.policy import VisuomotorPolicy
     from synih.stages.policy import policy_configs
+    from synih.stages.settings import settings_from
     from synih.training.policy_trainer import PolicyTrainer
 
     cfg = profile_config()
-    policy_cfg, trainer_cfg = policy_configs(cfg)
+    policy_cfg, trainer_cfg = policy_configs(settings_from(cfg).policy)
     torch.manual_seed(0)
     batch = make_batch(policy_cfg, int(cfg.policy.batch_size))
     policy = VisuomotorPolicy(policy_cfg).fit_normalizers(batch)
@@ -76,12 +77,13 @@ def nvs_trainer(variant: str, tmp: str, image_size: int | None = None):
     import dataclasses
 
     from synih.modules.nvs import NVSModel
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import nvs_configs
     from synih.training.nvs_trainer import NVSTrainer
 
     size_override = () if image_size is None else (f"nvs.model.image_size={image_size}",)
     cfg = profile_config(("task=lift", "views=av_gtih", *size_override))
-    nvs_cfg, trainer_cfg = nvs_configs(cfg)
+    nvs_cfg, trainer_cfg = nvs_configs(settings_from(cfg).synth)
     torch.manual_seed(0)
     model = NVSModel(nvs_cfg)
     b, size = trainer_cfg.batch_size, int(cfg.env.image_size)

@@ -281,12 +281,13 @@ def base_synthesizer(ablation: Ablation, overrides=()) -> str:
     """Train (or reuse) the sweep's base synthesizer; returns its model directory."""
     import torch
 
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import stage_nvs
 
     cmd = [sys.executable, str(project_dir() / "train.py"), *ablation.base_overrides(overrides)]
     _train(cmd, "base synthesizer")
     torch.set_num_threads(1)
-    return str(stage_nvs(compose_config(ablation.base_overrides(overrides))))  # the cached model just trained
+    return str(stage_nvs(settings_from(compose_config(ablation.base_overrides(overrides))).synth))  # the cached model just trained
 
 
 # ------------------------------------------------------------------------------------ report
@@ -339,13 +340,12 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     """Image grid of held-out target-task frames, one row each: AV | GT-IH | one column per
     ``ablation.grid`` variant, synthesized by the transform its evaluation used (the job's cached
     model and ``nvs.sampler``; nothing trains)."""
-    from omegaconf import OmegaConf
 
     from synih import keys
     from synih.data.buffer import load_buffer
     from synih.images import image_grid, write_png
-    from synih.stages.common import demos_path, resolve_device
     from synih.stages.inputs import nvs_buffer
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import stage_nvs
     from synih.transforms import SynthesisFactory
 
@@ -353,22 +353,21 @@ def nvs_grid(ablation: Ablation, jobs: list[Job], path: Path, rows_shown: int = 
     by_variant = {j.variant: j for j in jobs if j.views in synthesized}
     columns, inputs = [], None
     for variant in ablation.grid:
-        cfg = compose_config(by_variant[variant].overrides)
+        synth = settings_from(compose_config(by_variant[variant].overrides)).synth
         if inputs is None:
-            frames = load_buffer(demos_path(cfg)).spaced_frames("valid", rows_shown)
+            frames = load_buffer(synth.demos.path).spaced_frames("valid", rows_shown)
             columns += [frames.get(keys.AV_IMAGE), frames.get(keys.IH_IMAGE)]
             inputs = frames.select(keys.AV_IMAGE, keys.T_AV_IH, keys.fovy_key(keys.AGENTVIEW))
-        sampler = OmegaConf.to_container(cfg.nvs.sampler, resolve=True) if cfg.nvs.get("sampler") else {}
-        factory = SynthesisFactory(str(stage_nvs(cfg)), sampler, resolve_device(cfg.device),
+        factory = SynthesisFactory(str(stage_nvs(synth)), synth.sampler, synth.artifacts.device,
                                    out_hw=tuple(inputs.get(keys.AV_IMAGE).shape[-2:]))
         factory()
         synthesis = factory.transforms[-1]  # the synthesis itself (a reprojecting model's comes after ReprojectAgentView)
         model = synthesis.module.model.config
         own = inputs.clone()
         if model.av_warp:  # this synthesizer reads the agent view reprojected into the in-hand camera
-            own.set(keys.AV_WARP, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
+            own.set(keys.AV_WARP, nvs_buffer(synth)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
         elif model.av_source_size:  # this synthesizer reads the agent view rendered finer
-            own.set(keys.AV_IMAGE_NVS, nvs_buffer(cfg)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
+            own.set(keys.AV_IMAGE_NVS, nvs_buffer(synth)[0].spaced_frames("valid", rows_shown).get(keys.AV_IMAGE))
         columns.append(synthesis.module(own).get(keys.IH_IMAGE).cpu())
     return write_png(path, image_grid(columns))
 

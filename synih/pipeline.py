@@ -1,10 +1,11 @@
 """The experiment pipeline behind ``python train.py``: collect -> nvs -> policy -> eval.
 
-``run`` checks the whole config, sets the job's threads (and process group under torchrun), and
+``run`` checks the whole config and builds each stage's typed settings from it once
+(:mod:`synih.stages.settings`), sets the job's threads (and process group under torchrun), and
 runs ``cfg.stage``; each stage lives in its own module of :mod:`synih.stages` (collect, inputs,
-synthesizer, prior, policy, evaluation, onpolicy, curves; checks and threads beside them), and
-only those modules read the Hydra config: they turn it into the plain arguments and dataclasses
-of the lower layers. ``stage=all`` runs every stage whose artifact is missing and reuses the
+synthesizer, prior, policy, evaluation, onpolicy, curves; checks and threads beside them) and
+takes only its settings, which it turns into the plain arguments and dataclasses of the lower
+layers. ``stage=all`` runs every stage whose artifact is missing and reuses the
 others; naming a stage runs it (collection then extends the file to ``collect.num_demos``;
 training stages resume or reuse their cached artifact).
 
@@ -22,7 +23,6 @@ from omegaconf import DictConfig
 
 from synih.stages.checks import check_config
 from synih.stages.collect import stage_collect
-from synih.stages.common import demos_path, resolve_device
 from synih.stages.curves import stage_curve
 from synih.stages.evaluation import stage_eval
 from synih.stages.policy import stage_policy
@@ -31,43 +31,43 @@ from synih.stages.threads import default_threads, launcher_slot
 
 
 def run(cfg: DictConfig) -> None:
-    """Check the whole config, then run ``cfg.stage`` (see module docstring)."""
+    """Check the whole config, build its settings, then run ``cfg.stage`` (see module docstring)."""
     from synih.distributed import export_slurm_tasks, process_group, rank, world_size
     from synih.envs.quiet import quiet_logs  # importing synih.envs chooses the GL backend (synih.envs.render)
 
     quiet_logs()
-    check_config(cfg)
+    settings = check_config(cfg)
     export_slurm_tasks()  # a Slurm job of several tasks: the variables torchrun would set
-    if world_size() > 1 and cfg.stage != "policy":
-        raise ValueError(f"config stage={cfg.stage}: {world_size()} processes (torchrun, or a Slurm job's tasks) train"
+    if world_size() > 1 and settings.stage != "policy":
+        raise ValueError(f"config stage={settings.stage}: {world_size()} processes (torchrun, or a Slurm job's tasks) train"
                          " together in stage=policy only; run the other stages in one process")
-    torch.manual_seed(int(cfg.seed))
+    torch.manual_seed(int(settings.seed))
     if multiprocessing.get_start_method(allow_none=True) not in (None, "spawn", "fork", "forkserver"):
         multiprocessing.set_start_method("spawn", force=True)  # a joblib (loky) worker: our workers are plain spawns
     slot, concurrent = launcher_slot()
-    torch.set_num_threads(int(cfg.get("threads") or default_threads(concurrent)))
-    if cfg.device in ("auto", "cuda") and concurrent > 1 and torch.cuda.device_count() > 1:
+    torch.set_num_threads(int(settings.threads or default_threads(concurrent)))
+    if settings.device in ("auto", "cuda") and concurrent > 1 and torch.cuda.device_count() > 1:
         torch.cuda.set_device(slot % torch.cuda.device_count())  # concurrent local jobs (or ranks) spread over the GPUs
-    stage = cfg.stage
+    stage = settings.stage
     if stage == "collect":
-        stage_collect(cfg)
+        stage_collect(settings.demos)
     elif stage == "nvs":
-        report_nvs(cfg, stage_nvs(cfg))
+        report_nvs(settings.synth, stage_nvs(settings.synth))
     elif stage == "distill":
-        stage_distill(cfg)
+        stage_distill(settings.synth)
     elif stage == "policy":
-        with process_group(resolve_device(cfg.device)) as backend:
+        with process_group(settings.policy.artifacts.device) as backend:
             if backend:
                 print(f"[policy] rank {rank()} of {world_size()}: data-parallel ({backend})", flush=True)
-            stage_policy(cfg)
+            stage_policy(settings.policy)
     elif stage == "curve":
-        stage_curve(cfg)
-    elif cfg.task.get("env_name") is None:  # a real-robot task: train what it needs, deploy instead of eval
-        if cfg.views.in_hand_source == "nvs":
-            stage_nvs(cfg)
-        stage_policy(cfg)
-        print(f"[eval] task={cfg.task.name} has no simulator: deploy it with python -m synih.deploy (docs/real_robot.md)")
+        stage_curve(settings.eval)
+    elif not settings.demos.task.simulated:  # a real-robot task: train what it needs, deploy instead of eval
+        if settings.eval.views.in_hand_source == "nvs":
+            stage_nvs(settings.synth)
+        stage_policy(settings.policy)
+        print(f"[eval] task={settings.demos.task.name} has no simulator: deploy it with python -m synih.deploy (docs/real_robot.md)")
     else:  # eval, all: eval builds (or reuses) everything it needs, collection included
-        if stage == "all" and demos_path(cfg).exists():
-            print(f"[collect] reusing {demos_path(cfg)}")
-        stage_eval(cfg)
+        if stage == "all" and settings.demos.path.exists():
+            print(f"[collect] reusing {settings.demos.path}")
+        stage_eval(settings.eval)

@@ -130,7 +130,7 @@ def test_pipeline_hook_puts_the_error_before_synthesis_and_the_env_specs_check(l
     from synih.transforms import PoseNoiseFactory, SynthesisFactory
 
     nvs_dir = tiny_nvs_dir(tmp_path / "nvs")
-    cfg = compose_config(["views=av_synih", "eval.pose_noise.rot_deg=1", "eval.pose_noise.trans_mm=5"])
+    cfg = eval_settings(["views=av_synih", "eval.pose_noise.rot_deg=1", "eval.pose_noise.trans_mm=5"])
     factory = with_pose_noise(cfg, SynthesisFactory(str(nvs_dir), {"num_steps": 1}, "cpu"))
     assert isinstance(factory, PoseNoiseFactory)
     transform = factory()
@@ -141,10 +141,10 @@ def test_pipeline_hook_puts_the_error_before_synthesis_and_the_env_specs_check(l
     assert env.reset()[keys.IH_IMAGE].shape == (3, 32, 32) and factory.ms_per_frame() > 0
     assert pose_noise_fields(cfg) == {"pose_noise": {"rot_deg": 1.0, "trans_mm": 5.0, "seed": 0}}
     exact = SynthesisFactory(str(nvs_dir), {}, "cpu")
-    assert with_pose_noise(compose_config(["views=av_synih"]), exact) is exact
+    assert with_pose_noise(eval_settings(["views=av_synih"]), exact) is exact
     with pytest.raises(ValueError, match="views=av "):
-        with_pose_noise(compose_config(["views=av", "eval.pose_noise.rot_deg=1"]), None)
-    assert pose_noise_fields(compose_config(["views=av"])) == {}
+        with_pose_noise(eval_settings(["views=av", "eval.pose_noise.rot_deg=1"]), None)
+    assert pose_noise_fields(eval_settings(["views=av"])) == {}
 
 
 # ------------------------------------------------------------------------------------ CorruptDepth
@@ -190,7 +190,7 @@ def test_depth_noise_hook_reaches_the_reprojection_and_the_results(lift, lift_de
     torch.manual_seed(0)
     nvs_dir = tmp_path / "nvs"
     save_nvs(nvs_dir, NVSModel(NVSConfig(**{**TINY, "image_size": 16, "av_warp": True})))
-    cfg = compose_config(["views=av_synih", "eval.depth_noise.sigma_mm=5", "eval.depth_noise.holes=0.1"])
+    cfg = eval_settings(["views=av_synih", "eval.depth_noise.sigma_mm=5", "eval.depth_noise.holes=0.1"])
     factory = with_depth_noise(cfg, SynthesisFactory(str(nvs_dir), {"num_steps": 1}, "cpu", out_hw=(32, 32)))
     assert isinstance(factory, DepthNoiseFactory)
     transform = factory()
@@ -203,14 +203,14 @@ def test_depth_noise_hook_reaches_the_reprojection_and_the_results(lift, lift_de
     exact = ReprojectAgentView(16)(lift_depth.reset().select(*ReprojectAgentView(16).in_keys)).get(keys.AV_WARP)
     assert td[keys.AV_WARP].shape == exact.shape and not torch.equal(td[keys.AV_WARP], exact)  # drawn from noisy depth
     assert depth_noise_fields(cfg) == {"depth_noise": {"sigma_mm": 5.0, "holes": 0.1, "seed": 0}}
-    assert depth_noise_fields(compose_config(["views=av_synih"])) == {"depth_noise": {"sigma_mm": 0.0, "holes": 0.0,
-                                                                                       "seed": 0}}
+    assert depth_noise_fields(eval_settings(["views=av_synih"])) == {"depth_noise": {"sigma_mm": 0.0, "holes": 0.0,
+                                                                                      "seed": 0}}
     plain = SynthesisFactory(str(nvs_dir), {}, "cpu")
-    assert with_depth_noise(compose_config(["views=av_synih"]), plain) is plain
+    assert with_depth_noise(eval_settings(["views=av_synih"]), plain) is plain
     with pytest.raises(ValueError, match="views=av with nvs.model.av_warp=True reads no depth"):
-        with_depth_noise(compose_config(["views=av", "eval.depth_noise.sigma_mm=5"]), None)
+        with_depth_noise(eval_settings(["views=av", "eval.depth_noise.sigma_mm=5"]), None)
     with pytest.raises(ValueError, match="av_warp=False reads no depth"):
-        with_depth_noise(compose_config(["views=av_synih", "nvs.model.av_warp=false", "eval.depth_noise.holes=0.2"]),
+        with_depth_noise(eval_settings(["views=av_synih", "nvs.model.av_warp=false", "eval.depth_noise.holes=0.2"]),
                          plain)
     with pytest.raises(KeyError, match="CorruptDepth: the env's observation spec has no agent-view depth"):
         TransformedEnv(lift, CorruptDepth(5.0)).observation_spec  # noqa: B018
@@ -220,11 +220,19 @@ def test_frozen_synthesizer_is_the_base_as_it_is(tmp_path):
     from synih.stages.synthesizer import stage_nvs
 
     base = tiny_nvs_dir(tmp_path / "base")
-    assert stage_nvs(compose_config([f"++nvs.base={base}", "++nvs.frozen=true", f"data.root={tmp_path}"])) == base
+    synth = lambda overrides: eval_settings(overrides).synth  # noqa: E731
+    assert stage_nvs(synth([f"++nvs.base={base}", "++nvs.frozen=true", f"data.root={tmp_path}"])) == base
     with pytest.raises(ValueError, match="nvs.base"):
-        stage_nvs(compose_config(["++nvs.frozen=true"]))
+        stage_nvs(synth(["++nvs.frozen=true"]))
     with pytest.raises(FileNotFoundError, match="missing"):
-        stage_nvs(compose_config([f"++nvs.base={tmp_path / 'missing'}", "++nvs.frozen=true"]))
+        stage_nvs(synth([f"++nvs.base={tmp_path / 'missing'}", "++nvs.frozen=true"]))
+
+
+def eval_settings(overrides: list[str]):
+    """The evaluation stage's settings of the config ``overrides`` compose."""
+    from synih.stages.settings import settings_from
+
+    return settings_from(compose_config(overrides)).eval
 
 
 # ------------------------------------------------------------------------------------ sweeps
@@ -239,6 +247,7 @@ def assert_applied(cfg: DictConfig, override: str) -> None:
 def test_every_sweep_job_composes_a_valid_config(name, tmp_path):
     from synih.stages.evaluation import pose_noise
     from synih.stages.inputs import nvs_model_settings
+    from synih.stages.settings import settings_from
 
     assert set(available()) == set(JOBS)
     ablation = load_ablation(name)
@@ -250,8 +259,9 @@ def test_every_sweep_job_composes_a_valid_config(name, tmp_path):
         for override in ablation.variants[job.variant]:
             assert_applied(cfg, override.replace("<base>", str(tmp_path)))
         if job.views == "av_synih":
-            NVSConfig.preset(cfg.nvs.preset, **nvs_model_settings(cfg))  # e.g. condition=pose_only
-            noise = pose_noise(cfg)
+            settings = settings_from(cfg)
+            NVSConfig.preset(cfg.nvs.preset, **nvs_model_settings(settings.synth))  # e.g. condition=pose_only
+            noise = pose_noise(settings.eval)
             PerturbPose(noise["rot_deg"], noise["trans_mm"], noise["seed"])
     if ablation.base is not None:
         cfg = compose_config(ablation.base_overrides(["profile=smoke"]))

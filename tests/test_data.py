@@ -677,6 +677,7 @@ def test_a_recording_with_its_depth_is_reprojected_as_the_replay_reprojects_it(d
     from hydra import compose, initialize_config_dir
 
     from synih.stages.inputs import nvs_buffer
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import nvs_configs
 
     root = tmp_path / "data"
@@ -685,8 +686,9 @@ def test_a_recording_with_its_depth_is_reprojected_as_the_replay_reprojects_it(d
     with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=["task=strawberry", "views=av_synih", "profile=smoke",
                                                        "nvs.model.av_source_size=0", f"data.root={root}"])
-    size = nvs_configs(cfg)[0].image_size
-    view, _ = nvs_buffer(cfg)
+    synth = settings_from(cfg).synth
+    size = nvs_configs(synth)[0].image_size
+    view, _ = nvs_buffer(synth)
     assert (root / "strawberry" / f"demos.warp{size}").is_dir()
     expected = reproject_recorded(recorded, tmp_path / f"at{size}", order, size=size, progress=False)
     assert expected["frames"] == sum(view.frames(split).batch_size[0] for split in order)

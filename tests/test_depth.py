@@ -176,6 +176,7 @@ def test_depth_source_is_validated_and_the_default_keeps_its_key():
     from synih.artifacts import config_hash
     from synih.stages.checks import check_config
     from synih.stages.inputs import nvs_env_settings
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import model_record, nvs_spec
 
     def cfg(*overrides):
@@ -184,9 +185,10 @@ def test_depth_source_is_validated_and_the_default_keeps_its_key():
 
     spec = lambda *o: config_hash(nvs_spec(cfg(*o), {"demos": "fp"}))  # noqa: E731
     assert spec() == spec("~nvs.model.depth") != spec("nvs.model.depth=learned")
-    assert model_record(cfg())["depth"] == "sensor" and model_record(cfg("nvs.model.depth=learned"))["depth"] == "learned"
-    assert nvs_env_settings(cfg()) == {"nvs_image_size": 128, "nvs_depth": True}
-    assert nvs_env_settings(cfg("nvs.model.depth=learned")) == {"nvs_image_size": 128}  # the env renders no depth
+    synth = lambda *o: settings_from(cfg(*o)).synth  # noqa: E731
+    assert model_record(synth())["depth"] == "sensor" and model_record(synth("nvs.model.depth=learned"))["depth"] == "learned"
+    assert nvs_env_settings(synth()) == {"nvs_image_size": 128, "nvs_depth": True}
+    assert nvs_env_settings(synth("nvs.model.depth=learned")) == {"nvs_image_size": 128}  # the env renders no depth
     for overrides, match in [
         (("nvs.model.depth=stereo",), "nvs.model.depth='stereo': expected one of"),
         (("nvs.model.depth=learned", "nvs.model.av_warp=false"), "needs nvs.model.av_warp=true"),
@@ -195,11 +197,10 @@ def test_depth_source_is_validated_and_the_default_keeps_its_key():
         (("nvs.model.depth=learned", "eval.depth_noise.sigma_mm=5"), "reads no depth"),
     ]:
         with pytest.raises(ValueError, match=match) as err:
-            c = cfg(*overrides)
-            check_config(c)
+            settings = check_config(cfg(*overrides))
             from synih.stages.evaluation import with_depth_noise
 
-            with_depth_noise(c, object())
+            with_depth_noise(settings.eval, object())
         assert "\n" not in str(err.value)
 
 

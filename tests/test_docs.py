@@ -109,18 +109,19 @@ def test_train_commands_compose_and_pass_the_config_checks(page, args, tmp_path)
     from synih.data.validate import DatasetError
     from synih.stages.checks import check_config
     from synih.stages.prior import pretrain_tasks, stage_nvs_prior
+    from synih.stages.settings import settings_from
 
     for overrides in train_jobs(args):
         if not any(o.startswith("data.root=") for o in overrides):
             overrides = [*overrides, f"data.root={tmp_path}"]
         cfg = compose_job(overrides)
-        for task in pretrain_tasks(cfg):  # a prior's tasks are collected beforehand (the page's first command)
+        for task in pretrain_tasks(settings_from(cfg).synth):  # a prior's tasks are collected beforehand (the page's first command)
             (Path(cfg.data.root) / task).mkdir(parents=True, exist_ok=True)
             (Path(cfg.data.root) / task / "demos.hdf5").touch()
-        check_config(cfg)
-        if pretrain_tasks(cfg):  # the prior's own refusals come first; these placeholders stop it at the reading
+        synth = check_config(cfg).synth
+        if pretrain_tasks(synth):  # the prior's own refusals come first; these placeholders stop it at the reading
             with pytest.raises(DatasetError):
-                stage_nvs_prior(cfg)
+                stage_nvs_prior(synth)
 
 
 def module_help(module: str, args: list[str]) -> str:
@@ -149,7 +150,6 @@ def test_module_commands_answer_help_with_every_flag_they_use(page, module, args
 
 def test_the_task_config_for_ones_own_robot_composes_and_passes_the_config_checks(tmp_path):
     from synih.stages.checks import check_config
-    from synih.stages.common import image_hw
 
     yaml = [b for b in fenced((ROOT / "docs" / "real_robot.md").read_text(), "yaml")
             if b.split("\n")[1].startswith("# conf/task/")]
@@ -161,9 +161,9 @@ def test_the_task_config_for_ones_own_robot_composes_and_passes_the_config_check
     task = Path(name).stem
     for stage in ("nvs", "policy"):
         cfg = compose_job([f"task={task}", f"stage={stage}", "nvs.model.av_source_size=0"], conf)
-        check_config(cfg)
+        settings = check_config(cfg)
     assert cfg.task.name == task and cfg.task.env_name is None and cfg.policy.obs_horizon == 1
-    assert image_hw(cfg) == (240, 320)
+    assert settings.demos.image_hw == (240, 320)
 
 
 def readme_api_example() -> str:

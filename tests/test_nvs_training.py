@@ -285,14 +285,15 @@ def test_a_longer_synthesizer_continues_the_shorter_run_of_its_settings(buffer, 
 
     from hydra import compose, initialize_config_dir
 
+    from synih.stages.settings import settings_from
     from synih.stages.synthesizer import nvs_configs, stage_nvs
 
     def cfg(*overrides):  # the fixture's data root: profile=smoke's 3 demos, demo_2 held out
         with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
-            return compose("config", overrides=["profile=smoke", "profile_name=smoke", "logger=none",
-                                                f"data.root={Path(buffer.path).parents[1]}", "nvs.train.checkpoint_every=4",
-                                                "nvs.train.val_every=4", "nvs.model.av_warp=false",  # trains on `buffer`
-                                                "nvs.model.av_source_size=0", *overrides])
+            return settings_from(compose("config", overrides=[
+                "profile=smoke", "profile_name=smoke", "logger=none", f"data.root={Path(buffer.path).parents[1]}",
+                "nvs.train.checkpoint_every=4", "nvs.train.val_every=4", "nvs.model.av_warp=false",  # trains on `buffer`
+                "nvs.model.av_source_size=0", *overrides])).synth
 
     short = stage_nvs(cfg("nvs.train.num_steps=4")).parent
     longer = stage_nvs(cfg("nvs.train.num_steps=8")).parent

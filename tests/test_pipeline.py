@@ -32,11 +32,12 @@ def test_demonstrations_are_extended_to_the_configured_number_and_a_larger_file_
 
     from synih.data.hdf5 import open_dataset
     from synih.stages.collect import demo_count, ensure_demos
+    from synih.stages.settings import settings_from
 
     def cfg(n):
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-            return compose("config", overrides=["profile=smoke", f"data.root={tmp_path}", f"collect.num_demos={n}",
-                                                "collect.workers=0"])
+            return settings_from(compose("config", overrides=["profile=smoke", f"data.root={tmp_path}",
+                                                              f"collect.num_demos={n}", "collect.workers=0"])).demos
 
     path = ensure_demos(cfg(1))
     with open_dataset(path) as r:

@@ -1,5 +1,6 @@
 """The whole config checked before any work starts: every setting the run will use, one line naming
-the key of the first mistake.
+the key of the first mistake; what passes is built into each stage's settings
+(:mod:`synih.stages.settings`).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from synih.stages.common import STAGES, resolve_device
 from synih.stages.inputs import DEPTH_SOURCES, av_source_size, av_warp, depth_configs, depth_source
 from synih.stages.policy import policy_configs
 from synih.stages.prior import pretrain_tasks, prior_demos
+from synih.stages.settings import Settings, SynthSettings, settings_from
 from synih.stages.synthesizer import nvs_configs
 
 IN_HAND_SOURCES = ("none", "render", "nvs")
@@ -37,9 +39,10 @@ def setting(cfg: DictConfig, key: str, kind=int, low=None, high=None, none_ok: b
     return number
 
 
-def check_config(cfg: DictConfig) -> None:
+def check_config(cfg: DictConfig) -> Settings:
     """Build and validate every setting the run will use before any work starts, so a mistake
-    surfaces in seconds with one line naming its key, not when its stage starts hours later."""
+    surfaces in seconds with one line naming its key, not when its stage starts hours later;
+    returns the stages' settings (:func:`synih.stages.settings.settings_from`)."""
     if cfg.stage not in STAGES:
         raise ValueError(f"stage={cfg.stage!r}: expected one of {', '.join(STAGES)}")
     setting(cfg, "threads", int, 1, none_ok=True)
@@ -66,49 +69,52 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"stage=curve: task={cfg.task.name} has no simulator to evaluate checkpoints on")
     if cfg.views.get("in_hand_source") not in IN_HAND_SOURCES:
         raise ValueError(f"config views.in_hand_source={cfg.views.get('in_hand_source')!r}: expected one of {IN_HAND_SOURCES}")
-    policy_configs(cfg)
+    settings = settings_from(cfg)
+    policy_configs(settings.policy)
+    synth = settings.synth
     if cfg.views.in_hand_source == "nvs" or cfg.stage in ("nvs", "distill"):
         setting(cfg, "nvs.train.hide_gripper_prob", float, 0.0, 1.0, none_ok=True)
         setting(cfg, "nvs.train.hide_gripper_size", float, 0.01, 1.0, none_ok=True)
         setting(cfg, "nvs.train.hide_gripper_decoys", int, 0, none_ok=True)
-        nvs_configs(cfg)
-        has_base = bool(pretrain_tasks(cfg) or cfg.nvs.get("base") or cfg.nvs.get("checkpoint"))
+        nvs_configs(synth)
+        has_base = bool(pretrain_tasks(synth) or cfg.nvs.get("base") or cfg.nvs.get("checkpoint"))
         if cfg.nvs.train.get("finetune") == "lora" and not has_base and not cfg.nvs.get("frozen"):
             raise ValueError("config nvs.train.finetune=lora adapts a base synthesizer; give nvs.pretrain.tasks, "
                              "nvs.base or nvs.checkpoint (or finetune=full to train from scratch)")
         setting(cfg, "nvs.pretrain.num_steps", int, 1, none_ok=True)
-        if pretrain_tasks(cfg):
+        if pretrain_tasks(synth):
             if cfg.nvs.get("base") or cfg.nvs.get("checkpoint"):
                 raise ValueError("config nvs.pretrain.tasks and nvs.base/nvs.checkpoint both name the base synthesizer; "
                                  "give one")
-            for task in pretrain_tasks(cfg):
-                prior_demos(cfg, task)
-        check_onpolicy(cfg)
-        check_av_warp(cfg)
+            for task in pretrain_tasks(synth):
+                prior_demos(synth, task)
+        check_onpolicy(cfg, synth)
+        check_av_warp(cfg, synth)
         sampler = cfg.nvs.get("sampler") or {}
         if sampler.get("name", "ddim") not in SAMPLER_NAMES:
             raise ValueError(f"config nvs.sampler.name={sampler.get('name')!r}: expected one of {SAMPLER_NAMES}")
         setting(cfg, "nvs.sampler.num_steps", int, 1, none_ok=True)
         setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
+    return settings
 
 
-def check_av_warp(cfg: DictConfig) -> None:
+def check_av_warp(cfg: DictConfig, synth: SynthSettings) -> None:
     """``nvs.model.av_warp`` needs the agent view's depth (rendered for a simulated task, recorded
     with a recording, where the recorded size is the one there is, or learned from the RGB with
     ``nvs.model.depth=learned``) and an agent view to hide the
     gripper in or to crop, neither of which the reprojected view is."""
-    source = depth_source(cfg)
+    source = depth_source(synth)
     if source not in DEPTH_SOURCES:
         raise ValueError(f"config nvs.model.depth={source!r}: expected one of {DEPTH_SOURCES}")
-    if not av_warp(cfg):
+    if not av_warp(synth):
         if source == "learned":
             raise ValueError("config nvs.model.depth=learned: the depth feeds the reprojection, so it needs "
                              "nvs.model.av_warp=true")
         return
     why = None
     if source == "learned":
-        depth_configs(cfg)
-    if cfg.task.get("env_name") is None and av_source_size(cfg):
+        depth_configs(synth)
+    if cfg.task.get("env_name") is None and av_source_size(synth):
         why = (f"task={cfg.task.name} is a recording, reprojected from its recorded agent view as it is: "
                "nvs.model.av_source_size=0 (without a recorded depth, learn it from the RGB: nvs.model.depth=learned)")
     elif float(cfg.nvs.train.get("hide_gripper_prob") or 0.0) > 0:
@@ -117,7 +123,7 @@ def check_av_warp(cfg: DictConfig) -> None:
         raise ValueError(f"config nvs.model.av_warp=true: {why}")
 
 
-def check_onpolicy(cfg: DictConfig) -> None:
+def check_onpolicy(cfg: DictConfig, synth: SynthSettings) -> None:
     """``nvs.onpolicy``: numbers in range, and rounds only where the policy acts on a synthesized
     view of a simulated task whose synthesizer is trained on the policy's own image size."""
     if not setting(cfg, "nvs.onpolicy.rounds", int, 0, none_ok=True):
@@ -133,7 +139,7 @@ def check_onpolicy(cfg: DictConfig) -> None:
         why = f"task={cfg.task.name} is a recording; on-policy frames need a simulator to render the real in-hand view"
     elif cfg.nvs.get("frozen"):
         why = "nvs.frozen=true uses a synthesizer as it is; on-policy rounds train it further"
-    elif av_source_size(cfg) or av_warp(cfg):
+    elif av_source_size(synth) or av_warp(synth):
         why = "nvs.model.av_source_size > 0 or av_warp: the on-policy frames hold the policy's agent view only"
     elif float(cfg.policy.train.get("synth_ih_prob") or 0.0) > 0:
         why = "policy.train.synth_ih_prob > 0 trains the policy on the synthesizer the rounds train on the policy's trials"

@@ -6,57 +6,54 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig
-
-from synih.stages.common import demos_path
+from synih.stages.settings import DemoSettings
 
 
-def stage_collect(cfg: DictConfig, locked: bool = False) -> Path:
+def stage_collect(s: DemoSettings, locked: bool = False) -> Path:
     """Write (or extend to) ``collect.num_demos`` successful expert demonstrations, holding the
     file's lock (``locked``: the caller holds it)."""
     from synih.artifacts import file_lock
 
-    path = demos_path(cfg)
-    if cfg.task.get("env_name") is None:  # a real-robot task (conf/task/strawberry.yaml): nothing to simulate
-        raise ValueError(f"task={cfg.task.name} is recorded on a real robot, stage=collect cannot simulate it: import its "
+    path = s.path
+    if not s.task.simulated:  # a real-robot task (conf/task/strawberry.yaml): nothing to simulate
+        raise ValueError(f"task={s.task.name} is recorded on a real robot, stage=collect cannot simulate it: import its "
                          f"demonstrations with `python -m synih.data.import_bag BAG [BAG ...] --calib calib.yaml --out {path}`")
     if not locked:
         with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
-            return stage_collect(cfg, locked=True)
+            return stage_collect(s, locked=True)
     from synih.data.collect import collect_demos
 
     summary = collect_demos(
-        cfg.task.env_name, path, int(cfg.collect.num_demos), image_size=int(cfg.env.image_size),
-        workers=int(cfg.collect.workers), seed=int(cfg.collect.seed), horizon=int(cfg.task.horizon),
-        val_ratio=float(cfg.collect.val_ratio), cheap_render=bool(cfg.env.cheap_render),
-        commit_every_s=float(cfg.collect.commit_every_s),
+        s.task.env_name, path, s.num_demos, image_size=int(s.env.image_size), workers=s.workers, seed=s.seed,
+        horizon=int(s.task.horizon), val_ratio=s.val_ratio, cheap_render=s.env.cheap_render,
+        commit_every_s=s.commit_every_s,
     )
-    print(f"[collect] {summary.total_demos} demos of {cfg.task.name} in {path} "
+    print(f"[collect] {summary.total_demos} demos of {s.task.name} in {path} "
           f"({summary.demos} new, {summary.failures} failed attempts, {summary.seconds_per_demo:.1f} s/demo)")
     return path
 
 
-def ensure_demos(cfg: DictConfig) -> Path:
+def ensure_demos(s: DemoSettings) -> Path:
     """The task's demonstrations, collected first if missing, extended if the file holds fewer
     than ``collect.num_demos`` (a file with more is refused: the models would not be the ones the
     config names). Jobs sharing ``data.root`` take turns: one collects while the others wait."""
     from synih.artifacts import file_lock
 
-    path = demos_path(cfg)
+    path = s.path
     if not path.exists():
         with file_lock(path.with_name(path.name + ".lock"), f"the collection of {path}"):
             if not path.exists():
-                return stage_collect(cfg, locked=True)
-    check_demos_task(cfg, path)
-    if cfg.task.get("env_name") is None:  # a real-robot recording holds what was recorded
+                return stage_collect(s, locked=True)
+    check_demos_task(s, path)
+    if not s.task.simulated:  # a real-robot recording holds what was recorded
         return path
-    have, want = demo_count(path), int(cfg.collect.num_demos)
+    have, want = demo_count(path), s.num_demos
     if have > want:
         raise ValueError(f"{path}: holds {have} demonstrations but collect.num_demos={want} (task.cpu.num_demos at "
                          f"profile=cpu); set it to {have} or point data.root elsewhere")
     if have < want:
         print(f"[collect] {path} holds {have} of collect.num_demos={want} demonstrations: collecting the rest")
-        stage_collect(cfg)
+        stage_collect(s)
     return path
 
 
@@ -69,23 +66,24 @@ def demo_count(path: Path) -> int:
         return len(schema.sorted_demo_names(f["data"].keys()))
 
 
-def check_demos_task(cfg: DictConfig, path: Path) -> None:
+def check_demos_task(s: DemoSettings, path: Path) -> None:
     """Refuse a demonstration file of another env than the task's (e.g. Lift demos under
     ``data.root/can``): a policy trained on it would be evaluated on the wrong task."""
     from synih.data.validate import open_h5, read_env_args
 
-    want = cfg.task.get("env_name")
+    want = s.task.env_name
     if want is None:  # a real-robot task: its file names the recording, not a simulator env
         return
     with open_h5(path) as f:
         have = read_env_args(f, path)["env_name"]
     if have != want:
         raise ValueError(f"{path}: holds {have} demonstrations (data.attrs['env_args'].env_name), but task="
-                         f"{cfg.task.name} runs {want}; move the file away or point data.root elsewhere")
+                         f"{s.task.name} runs {want}; move the file away or point data.root elsewhere")
 
 
-def demos_buffer(cfg: DictConfig):
+def demos_buffer(s: DemoSettings):
+    """The replay buffer over the task's demonstrations (:func:`ensure_demos`) and their fingerprint."""
     from synih.data.buffer import fingerprint, load_buffer
 
-    path = ensure_demos(cfg)
+    path = ensure_demos(s)
     return load_buffer(path), fingerprint(path)

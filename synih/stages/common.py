@@ -1,23 +1,22 @@
-"""What every stage shares: the demonstrations' path, the device, plain config values and typed
-settings from them, the run directory, and training a cached artifact with a run logger.
+"""What every stage shares: the device, plain config values and typed settings from them, the run
+directory, and training a cached artifact with a run logger.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+if TYPE_CHECKING:
+    from synih.stages.settings import Logging
+
 STAGES = ("collect", "nvs", "distill", "policy", "eval", "curve", "all")
-
-
-def demos_path(cfg: DictConfig) -> Path:
-    """``data.root/<task>/demos.hdf5`` (the layout the README documents)."""
-    return Path(cfg.data.root) / cfg.task.name / "demos.hdf5"
 
 
 def resolve_device(name: str) -> str:
@@ -41,7 +40,7 @@ def plain_values(node) -> Any:
 
 def dataclass_from(cls, values: dict | DictConfig | None, where: str, **fixed):
     """``cls(**values, **fixed)``, with a one-line error naming the config key of a typo."""
-    values = dict(plain_values(values) or {})
+    values = copy.deepcopy(dict(plain_values(values) or {}))
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
@@ -49,23 +48,21 @@ def dataclass_from(cls, values: dict | DictConfig | None, where: str, **fixed):
     return cls(**{**values, **fixed})
 
 
-def run_logger(cfg: DictConfig, run_dir: Path, name: str, total_steps: int | None = None):
+def run_logger(log: Logging, run_dir: Path, name: str, total_steps: int | None = None):
     from synih.logger import RunLogger
 
-    tags = [cfg.task.name, cfg.views.name, cfg.backbone.name, cfg.nvs.name]
-    return RunLogger(cfg.logger.name, run_dir, name, project=cfg.logger.get("project", "synih"),
-                     group=cfg.logger.get("group"), tags=tags, mode=cfg.logger.get("mode", "offline"),
-                     config=plain_values(cfg), total_steps=total_steps)
+    return RunLogger(log.backend, run_dir, name, project=log.project, group=log.group, tags=list(log.tags),
+                     mode=log.mode, config=log.config, total_steps=total_steps)
 
 
-def train_logged(cfg: DictConfig, art, run_name: str, total_steps: int, subdir: str, train, done: str) -> None:
+def train_logged(log: Logging, art, run_name: str, total_steps: int, subdir: str, train, done: str) -> None:
     """Build artifact ``art`` by ``train(dir, logger)`` with a run logger, then print ``done``,
     the time taken and where the model (``dir/subdir``) is. In a group of training processes
     (:mod:`synih.distributed`) every rank trains; rank 0 alone logs, reports and commits."""
     from synih.distributed import build_artifact, rank
 
     def build(d: Path):
-        logger = run_logger(cfg, d, run_name, total_steps) if rank() == 0 else None
+        logger = run_logger(log, d, run_name, total_steps) if rank() == 0 else None
         t0 = time.time()
         try:
             train(d, logger)
@@ -76,13 +73,6 @@ def train_logged(cfg: DictConfig, art, run_name: str, total_steps: int, subdir: 
             print(f"{done} in {time.time() - t0:.0f} s -> {d / subdir}")
 
     build_artifact(art, build)
-
-
-def image_hw(cfg: DictConfig) -> tuple[int, int]:
-    """(H, W) of the policy's images: the env's square renders, or a real-robot task's recorded
-    size (``task.image_hw``)."""
-    size = int(cfg.env.image_size)
-    return tuple(int(v) for v in (cfg.task.get("image_hw") or (size, size)))
 
 
 def run_dir() -> Path:

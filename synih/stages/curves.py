@@ -5,14 +5,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig
-
 from synih.stages.common import run_dir
 from synih.stages.evaluation import eval_trials, evaluate, in_hand_transform
 from synih.stages.policy import stage_policy
+from synih.stages.settings import EvalSettings
 
 
-def stage_curve(cfg: DictConfig) -> Path:
+def stage_curve(e: EvalSettings) -> Path:
     """The learning curve of the view config's policy: the direct protocol's success at each of
     its kept step checkpoints (their EMA weights), on the evaluation's seeds. Space and keep the
     checkpoints with ``policy.train.checkpoint_every`` / ``keep_checkpoints`` (neither changes the
@@ -24,27 +23,28 @@ def stage_curve(cfg: DictConfig) -> Path:
     from synih.records_report import curve_plot, curve_table
     from synih.training.policy_trainer import checkpoint_policy
 
-    policy_dir = stage_policy(cfg)
+    policy_dir = stage_policy(e.policy)
     entry = policy_dir.parent
-    transform = in_hand_transform(cfg)
+    transform = in_hand_transform(e)
+    task, views = e.trials.task.name, e.views
     points = []
     for path in step_checkpoints(entry / "checkpoints"):
         step = int(path.name.split("_")[1])
-        ev = evaluate(cfg, f"{entry.name}/{path.name}", checkpoint_policy(path), transform,
-                      f"curve {cfg.task.name} {cfg.views.name} step {step}")
+        ev = evaluate(e, f"{entry.name}/{path.name}", checkpoint_policy(path), transform,
+                      f"curve {task} {views.name} step {step}")
         points.append({"step": step, **success_summary(ev.success)})
         print(f"[curve] step {step}: {points[-1]['success_rate_mean']:.2f} +- {points[-1]['success_rate_std']:.2f}")
     if not points:
         raise ValueError(f"{entry / 'checkpoints'}: no step checkpoints to evaluate")
-    trials = eval_trials(cfg)
-    curve = {"kind": "learning_curve", "task": cfg.task.name, "views": cfg.views.name, "backbone": cfg.backbone.name,
-             "label": cfg.views.get("label", cfg.views.name), "profile": cfg.profile_name, "policy": entry.name,
-             "num_steps": int(cfg.policy.train.num_steps), "seeds": trials["seeds"], "repeats": trials["repeats"],
+    trials = eval_trials(e.trials)
+    curve = {"kind": "learning_curve", "task": task, "views": views.name, "backbone": e.policy.backbone["name"],
+             "label": views.label, "profile": e.profile, "policy": entry.name,
+             "num_steps": int(e.policy.values["train"]["num_steps"]), "seeds": trials["seeds"], "repeats": trials["repeats"],
              "max_steps": trials["max_steps"], "points": points}
     path = run_dir() / "curve.json"
     write_json(path, curve)
-    if cfg.results.get("dir"):
-        copy = Path(cfg.results.dir) / "curves" / cfg.profile_name / cfg.task.name / f"{cfg.views.name}.json"
+    if e.results_dir:
+        copy = Path(e.results_dir) / "curves" / e.profile / task / f"{views.name}.json"
         write_json(copy, curve)
         print(f"[curve] also -> {copy}")
     curve_plot([curve], run_dir() / "curve.png")

@@ -9,62 +9,61 @@ import time
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig
-
-from synih.stages.common import image_hw, plain_values, resolve_device, run_dir, run_logger
+from synih.stages.common import run_dir, run_logger
 from synih.stages.inputs import av_warp, learned_depth, nvs_env_settings, stage_depth
 from synih.stages.policy import av_only_cameras, policy_trained_on, stage_policy
+from synih.stages.settings import EvalSettings, Trials
 from synih.stages.synthesizer import model_record, nvs_offline_metrics, synthesizer_dir
 
 
-def eval_env_config(cfg: DictConfig):
+def eval_env_config(t: Trials):
     """The evaluation's ``EnvConfig``: the task's env rendering the view config's cameras, with
     the evaluation's episode limit; its ``seed`` fixes the model (object sizes) of every trial."""
     from synih.envs import EnvConfig
 
-    return EnvConfig(env_name=cfg.task.env_name, robot=cfg.task.robot, image_size=int(cfg.env.image_size),
-                     render_cameras=tuple(cfg.views.render_cameras), horizon=int(cfg.eval.max_steps),
-                     control_freq=int(cfg.env.control_freq), cheap_render=bool(cfg.env.cheap_render),
-                     seed=int(cfg.eval.seed_start))
+    return EnvConfig(env_name=t.task.env_name, robot=t.task.robot, image_size=int(t.env.image_size),
+                     render_cameras=t.render_cameras, horizon=t.max_steps, control_freq=int(t.env.control_freq),
+                     cheap_render=t.env.cheap_render, seed=t.seed_start)
 
 
-def eval_trials(cfg: DictConfig) -> dict:
+def eval_trials(t: Trials) -> dict:
     """The trials every view config runs (the same seeds for all) and how: ``evaluate_policy`` kwargs."""
     from synih.evaluate import eval_seeds
 
-    return dict(seeds=eval_seeds(int(cfg.eval.num_seeds), int(cfg.eval.seed_start)), repeats=int(cfg.eval.repeats),
-                max_steps=int(cfg.eval.max_steps), workers=int(cfg.eval.workers), retries=int(cfg.eval.retries))
+    return dict(seeds=eval_seeds(t.num_seeds, t.seed_start), repeats=t.repeats, max_steps=t.max_steps,
+                workers=t.workers, retries=t.retries)
 
 
-def in_hand_transform(cfg: DictConfig):
+def in_hand_transform(e: EvalSettings):
     """The factory of the view config's in-hand source transform at evaluation: synthesis (where
     ``views.in_hand_source`` is nvs), behind calibration noise on T_AV->IH (``eval.pose_noise``)
     and a real camera's depth noise (``eval.depth_noise``); None where the env renders what the
     policy reads."""
     transform = None
-    if cfg.views.in_hand_source == "nvs":
+    if e.views.in_hand_source == "nvs":
         from synih.transforms import SynthesisFactory
 
-        transform = SynthesisFactory(str(synthesizer_dir(cfg)), dict(plain_values(cfg.nvs.sampler) or {}), resolve_device(cfg.device),
-                                     out_hw=image_hw(cfg), depth_dir=str(stage_depth(cfg)) if learned_depth(cfg) else None)
-    return with_depth_noise(cfg, with_pose_noise(cfg, transform))
+        s = e.synth
+        transform = SynthesisFactory(str(synthesizer_dir(s)), s.sampler, s.artifacts.device, out_hw=s.demos.image_hw,
+                                     depth_dir=str(stage_depth(s)) if learned_depth(s) else None)
+    return with_depth_noise(e, with_pose_noise(e, transform))
 
 
-def evaluate(cfg: DictConfig, policy_id: str, policy, transform, label: str, videos: bool = False):
+def evaluate(e: EvalSettings, policy_id: str, policy, transform, label: str, videos: bool = False):
     """One evaluation of ``policy`` (a directory or a policy) on the evaluation's trials; without
     synthesis it is cached (:func:`synih.eval_cache.evaluate_cached`) under ``policy_id``."""
     from synih.eval_cache import evaluate_cached
     from synih.rollout import evaluate_policy
     from synih.stages.threads import sweep_position
 
-    kw = {**eval_trials(cfg), "progress": f"{sweep_position()}{label}"}
+    kw = {**eval_trials(e.trials), "progress": f"{sweep_position()}{label}"}
     if videos:
-        kw.update(videos=int(cfg.eval.videos), video_dir=run_dir() / "videos")
+        kw.update(videos=e.videos, video_dir=run_dir() / "videos")
     if transform is None:
-        return evaluate_cached(cfg.artifacts.root, policy_id, policy, eval_env_config(cfg), **kw)
-    env_config = eval_env_config(cfg)
-    if cfg.views.in_hand_source == "nvs":  # the synthesizer's own inputs: a finer or reprojected agent view
-        env_config = dataclasses.replace(env_config, **nvs_env_settings(cfg))
+        return evaluate_cached(e.policy.artifacts.root, policy_id, policy, eval_env_config(e.trials), **kw)
+    env_config = eval_env_config(e.trials)
+    if e.views.in_hand_source == "nvs":  # the synthesizer's own inputs: a finer or reprojected agent view
+        env_config = dataclasses.replace(env_config, **nvs_env_settings(e.synth))
     return evaluate_policy(policy, env_config, in_hand_transform_factory=transform, **kw)
 
 
@@ -80,62 +79,62 @@ class EvalRun:
     trained_on: dict = dataclasses.field(default_factory=dict)  # policy role -> :func:`trained_on` (None: unrecorded)
 
 
-def run_evaluations(cfg: DictConfig) -> EvalRun:
+def run_evaluations(e: EvalSettings) -> EvalRun:
     """Train or reuse every model the view config needs, then run its evaluations."""
-    views, task = cfg.views.name, cfg.task.name
-    policy_dir = stage_policy(cfg)
+    views, task = e.views.name, e.trials.task.name
+    policy_dir = stage_policy(e.policy)
     run = EvalRun(direct=None, trained_on={"policy": policy_trained_on(policy_dir)})
-    if cfg.views.in_hand_source == "nvs":
-        nvs_dir = synthesizer_dir(cfg)  # its metrics, and which synthesizer it is (a results file outlives its run)
-        run.nvs = {**nvs_offline_metrics(cfg, nvs_dir), "artifact": nvs_dir.parent.name,
-                   "model": model_record(cfg)}
-    transform = in_hand_transform(cfg)
+    if e.views.in_hand_source == "nvs":
+        nvs_dir = synthesizer_dir(e.synth)  # its metrics, and which synthesizer it is (a results file outlives its run)
+        run.nvs = {**nvs_offline_metrics(e.synth, nvs_dir), "artifact": nvs_dir.parent.name,
+                   "model": model_record(e.synth)}
+    transform = in_hand_transform(e)
     t0 = time.time()
-    run.direct = evaluate(cfg, policy_dir.parent.name, policy_dir, transform, f"eval {task} {views}", videos=True)
+    run.direct = evaluate(e, policy_dir.parent.name, policy_dir, transform, f"eval {task} {views}", videos=True)
     errored = f", {len(run.direct.errors)} trials errored (crashed workers)" if run.direct.errors else ""
-    print(f"[eval] {views}: {cfg.eval.num_seeds} seeds x {cfg.eval.repeats} repeats in {time.time() - t0:.0f} s{errored}")
+    print(f"[eval] {views}: {e.trials.num_seeds} seeds x {e.trials.repeats} repeats in {time.time() - t0:.0f} s{errored}")
     if run.nvs is not None:  # a synthesized view: its timing, then the two-stage protocol's AV-only trials
         run.nvs["ms_per_frame"] = transform.ms_per_frame()
         from synih.evaluate import closed_loop_synthesis
 
-        closed = closed_loop_synthesis(eval_trials(cfg)["seeds"], run.direct.success, run.direct.synthesis_psnr)
+        closed = closed_loop_synthesis(eval_trials(e.trials)["seeds"], run.direct.success, run.direct.synthesis_psnr)
         if closed is not None:  # the recorded trials: the view along the states the policy reached
             run.nvs["closed_loop"] = closed
         # The two-stage protocol's first stage, after the direct trials: a sweep's `views=av` job
         # may be running this very evaluation, and waiting on its cache lock first would idle.
-        av_dir = stage_policy(cfg, av_only_cameras(cfg))
+        av_dir = stage_policy(e.policy, av_only_cameras(e.policy))
         run.trained_on["av_only"] = policy_trained_on(av_dir)
-        run.av_only = evaluate(cfg, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
+        run.av_only = evaluate(e, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     return run
 
 
-def protocol_results(cfg: DictConfig, run: EvalRun) -> dict:
+def protocol_results(e: EvalSettings, run: EvalRun) -> dict:
     """The ``results.json`` object of the run: the direct protocol, and the two-stage one where
     the in-hand view is synthesized (:func:`synih.evaluate.build_results`)."""
     from synih.evaluate import build_results
 
     av_only = run.av_only
-    return build_results(cfg.task.name, cfg.views.name, cfg.backbone.name, eval_trials(cfg)["seeds"], run.direct.success,
-                         av_only=av_only.success if av_only else None, nvs=run.nvs, errors=run.direct.errors,
-                         av_only_errors=av_only.errors if av_only else (), max_steps=int(cfg.eval.max_steps),
-                         profile=cfg.profile_name, in_hand_source=cfg.views.in_hand_source,
-                         label=cfg.views.get("label", cfg.views.name), policy_cameras=list(cfg.views.policy_cameras),
-                         training_seed=int(cfg.seed), trained_on=run.trained_on,
-                         **pose_noise_fields(cfg), **depth_noise_fields(cfg))
+    views = e.views
+    return build_results(e.trials.task.name, views.name, e.policy.backbone["name"], eval_trials(e.trials)["seeds"],
+                         run.direct.success, av_only=av_only.success if av_only else None, nvs=run.nvs,
+                         errors=run.direct.errors, av_only_errors=av_only.errors if av_only else (),
+                         max_steps=e.trials.max_steps, profile=e.profile, in_hand_source=views.in_hand_source,
+                         label=views.label, policy_cameras=list(views.policy_cameras), training_seed=int(e.policy.seed),
+                         trained_on=run.trained_on, **pose_noise_fields(e), **depth_noise_fields(e))
 
 
-def report_results(cfg: DictConfig, results: dict, videos=()) -> Path:
+def report_results(e: EvalSettings, results: dict, videos=()) -> Path:
     """Write ``results.json`` (and its copy under ``results.dir``), the chart, the logger's
     summary and the console table; returns the results file."""
     from synih.evaluate import write_results
     from synih.report import bar_chart, format_results, log_results, publish
 
     path = write_results(run_dir(), results)
-    if cfg.results.get("dir"):
-        print(f"[eval] results also -> {publish(results, cfg.results.dir, cfg.profile_name, cfg.results.get('arm'))}")
+    if e.results_dir:
+        print(f"[eval] results also -> {publish(results, e.results_dir, e.profile, e.results_arm)}")
     chart = run_dir() / "results.png"
     bar_chart([results], chart)
-    logger = run_logger(cfg, run_dir(), f"eval-{cfg.task.name}-{cfg.views.name}-{cfg.backbone.name}")
+    logger = run_logger(e.policy.artifacts.log, run_dir(), f"eval-{e.trials.task.name}-{e.views.name}-{e.policy.backbone['name']}")
     try:
         log_results(logger, results, chart, videos)
     finally:
@@ -146,59 +145,59 @@ def report_results(cfg: DictConfig, results: dict, videos=()) -> Path:
     return path
 
 
-def stage_eval(cfg: DictConfig) -> Path:
+def stage_eval(e: EvalSettings) -> Path:
     """Evaluate ``views`` on the protocol's seeds: run, protocol, report; returns ``results.json``."""
-    run = run_evaluations(cfg)
-    return report_results(cfg, protocol_results(cfg, run), run.direct.videos)
+    run = run_evaluations(e)
+    return report_results(e, protocol_results(e, run), run.direct.videos)
 
 
-def pose_noise(cfg: DictConfig) -> dict:
+def pose_noise(e: EvalSettings) -> dict:
     """``eval.pose_noise`` as plain numbers {rot_deg, trans_mm, seed} (zeros when absent)."""
-    node = cfg.eval.get("pose_noise") or {}
+    node = e.pose_noise
     return {"rot_deg": float(node.get("rot_deg", 0.0)), "trans_mm": float(node.get("trans_mm", 0.0)),
             "seed": int(node.get("seed", 0))}
 
 
-def pose_noise_fields(cfg: DictConfig) -> dict:
+def pose_noise_fields(e: EvalSettings) -> dict:
     """The ``pose_noise`` entry of ``results.json`` for synthesized views (nothing otherwise)."""
-    return {"pose_noise": pose_noise(cfg)} if cfg.views.in_hand_source == "nvs" else {}
+    return {"pose_noise": pose_noise(e)} if e.views.in_hand_source == "nvs" else {}
 
 
-def with_pose_noise(cfg: DictConfig, factory):
+def with_pose_noise(e: EvalSettings, factory):
     """``factory`` unchanged for the exact pose, else a :class:`PoseNoiseFactory` around it."""
-    noise = pose_noise(cfg)
+    noise = pose_noise(e)
     if noise["rot_deg"] == 0 and noise["trans_mm"] == 0:
         return factory
     if factory is None:
-        raise ValueError(f"eval.pose_noise={noise}: views={cfg.views.name} synthesizes nothing, so a pose error "
+        raise ValueError(f"eval.pose_noise={noise}: views={e.views.name} synthesizes nothing, so a pose error "
                          "changes nothing (use a view config whose in_hand_source is nvs)")
     from synih.transforms import PoseNoiseFactory
 
     return PoseNoiseFactory(factory, **noise)
 
 
-def depth_noise(cfg: DictConfig) -> dict:
+def depth_noise(e: EvalSettings) -> dict:
     """``eval.depth_noise`` as plain numbers {sigma_mm, holes, seed} (zeros when absent)."""
-    node = cfg.eval.get("depth_noise") or {}
+    node = e.depth_noise
     return {"sigma_mm": float(node.get("sigma_mm", 0.0)), "holes": float(node.get("holes", 0.0)),
             "seed": int(node.get("seed", 0))}
 
 
-def depth_noise_fields(cfg: DictConfig) -> dict:
+def depth_noise_fields(e: EvalSettings) -> dict:
     """The ``depth_noise`` entry of ``results.json`` where the synthesizer reads the agent view's
     depth (nothing otherwise)."""
-    reads_depth = cfg.views.in_hand_source == "nvs" and av_warp(cfg) and not learned_depth(cfg)
-    return {"depth_noise": depth_noise(cfg)} if reads_depth else {}
+    reads_depth = e.views.in_hand_source == "nvs" and av_warp(e.synth) and not learned_depth(e.synth)
+    return {"depth_noise": depth_noise(e)} if reads_depth else {}
 
 
-def with_depth_noise(cfg: DictConfig, factory):
+def with_depth_noise(e: EvalSettings, factory):
     """``factory`` unchanged for the simulator's exact depth, else a :class:`DepthNoiseFactory` around it."""
-    noise = depth_noise(cfg)
+    noise = depth_noise(e)
     if noise["sigma_mm"] == 0 and noise["holes"] == 0:
         return factory
-    if not depth_noise_fields(cfg):
-        raise ValueError(f"eval.depth_noise={noise}: views={cfg.views.name} with nvs.model.av_warp="
-                         f"{cfg.nvs.model.get('av_warp')} reads no depth, so depth noise changes nothing (use"
+    if not depth_noise_fields(e):
+        raise ValueError(f"eval.depth_noise={noise}: views={e.views.name} with nvs.model.av_warp="
+                         f"{e.synth.model.get('av_warp')} reads no depth, so depth noise changes nothing (use"
                          " views=av_synih with the reprojecting synthesizer, nvs.model.av_warp=true)")
     from synih.transforms import DepthNoiseFactory
 

@@ -12,55 +12,55 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
 
 from synih.stages.collect import demos_buffer, ensure_demos
-from synih.stages.common import dataclass_from, demos_path, image_hw, plain_values, resolve_device, train_logged
+from synih.stages.common import dataclass_from, train_logged
+from synih.stages.settings import SynthSettings
 
 
-def av_source_size(cfg: DictConfig) -> int:
+def av_source_size(s: SynthSettings) -> int:
     """``nvs.model.av_source_size``: the size of the agent view the synthesizer reads (0: the policy's)."""
-    return int((cfg.nvs.get("model") or {}).get("av_source_size") or 0)
+    return int(s.model.get("av_source_size") or 0)
 
 
-def av_warp(cfg: DictConfig) -> bool:
+def av_warp(s: SynthSettings) -> bool:
     """``nvs.model.av_warp``: the synthesizer reads the agent view reprojected into the in-hand camera."""
-    return bool((cfg.nvs.get("model") or {}).get("av_warp"))
+    return bool(s.model.get("av_warp"))
 
 
 DEPTH_SOURCES = ("sensor", "learned")
 
 
-def depth_source(cfg: DictConfig) -> str:
+def depth_source(s: SynthSettings) -> str:
     """``nvs.model.depth``: where the reprojecting synthesizer's agent-view depth comes from,
     ``sensor`` (the simulator's or an RGB-D camera's) or ``learned`` (predicted from the RGB by
     the depth model of :func:`stage_depth`)."""
-    return str((cfg.nvs.get("model") or {}).get("depth") or "sensor")
+    return str(s.model.get("depth") or "sensor")
 
 
-def learned_depth(cfg: DictConfig) -> bool:
-    return av_warp(cfg) and depth_source(cfg) == "learned"
+def learned_depth(s: SynthSettings) -> bool:
+    return av_warp(s) and depth_source(s) == "learned"
 
 
-def nvs_model_settings(cfg: DictConfig) -> dict:
+def nvs_model_settings(s: SynthSettings) -> dict:
     """``nvs.model`` as NVSConfig fields: without ``depth``, which says who feeds the model, not what it is."""
-    model = dict(plain_values(cfg.nvs.get("model")) or {})
+    model = s.model
     model.pop("depth", None)
     return model
 
 
-def nvs_env_settings(cfg: DictConfig) -> dict:
+def nvs_env_settings(s: SynthSettings) -> dict:
     """The ``EnvConfig`` fields the synthesizer's extra inputs need: the finer agent view
     (``nvs_image_size``) and, to reproject it by a sensor's depth, that depth (``nvs_depth``)."""
     out = {}
-    if av_source_size(cfg):
-        out["nvs_image_size"] = av_source_size(cfg)
-    if av_warp(cfg) and not learned_depth(cfg):
+    if av_source_size(s):
+        out["nvs_image_size"] = av_source_size(s)
+    if av_warp(s) and not learned_depth(s):
         out["nvs_depth"] = True
     return out
 
 
-def beside_demos(cfg: DictConfig, name: str, what: str, build, replays: bool = True) -> Path:
+def beside_demos(s: SynthSettings, name: str, what: str, build, replays: bool = True) -> Path:
     """``data.root/<task>/<name>``, made from the task's demonstrations by ``build(src, path)``
     (which returns the line to print) once, and again when they change: ``<name>.source.json``
     records which it was made from; jobs sharing ``data.root`` take turns (a lock). A build that
@@ -69,10 +69,10 @@ def beside_demos(cfg: DictConfig, name: str, what: str, build, replays: bool = T
     from synih.data.buffer import fingerprint
     from synih.files import write_json
 
-    if replays and cfg.task.get("env_name") is None:
-        raise ValueError(f"{what}: task={cfg.task.name} is a recording, not a simulated task; its demonstrations "
+    if replays and not s.demos.task.simulated:
+        raise ValueError(f"{what}: task={s.demos.task.name} is a recording, not a simulated task; its demonstrations "
                          "cannot be replayed")
-    src = ensure_demos(cfg)
+    src = ensure_demos(s.demos)
     path = src.with_name(name)
     record = path.with_name(path.name + ".source.json")
     with file_lock(path.with_name(path.name + ".lock"), f"{what} of {src}"):
@@ -85,7 +85,7 @@ def beside_demos(cfg: DictConfig, name: str, what: str, build, replays: bool = T
     return path
 
 
-def reprojected_views(cfg: DictConfig, buffer) -> Path:
+def reprojected_views(s: SynthSettings, buffer) -> Path:
     """The agent views of ``buffer``'s demonstrations reprojected into the in-hand camera at the
     synthesizer's size: replayed from their states from the agent view at ``nvs.model.av_source_size``
     (else the demonstrations' own; :func:`synih.data.rerender.render_warps`), or for a recording
@@ -94,94 +94,93 @@ def reprojected_views(cfg: DictConfig, buffer) -> Path:
     from synih.data.rerender import render_warps, reproject_recorded
     from synih.stages.synthesizer import nvs_configs
 
-    size, source = nvs_configs(cfg)[0].image_size, av_source_size(cfg)
-    recorded = cfg.task.get("env_name") is None
-    if learned_depth(cfg):
-        return predicted_views(cfg, size)
+    size, source = nvs_configs(s)[0].image_size, av_source_size(s)
+    recorded = not s.demos.task.simulated
+    if learned_depth(s):
+        return predicted_views(s, size)
 
     def build(src, path):
         order = {split: buffer.demo_names(split) for split in buffer.splits}
         if recorded:
             done = reproject_recorded(src, path, order, size)
         else:
-            done = render_warps(src, path, order, size, source or None, workers=max(1, int(cfg.collect.workers)))
+            done = render_warps(src, path, order, size, source or None, workers=max(1, s.demos.workers))
         return f"[nvs] reprojected {done['frames']} agent views into the in-hand camera in {done['seconds']:.0f} s -> {path}"
 
-    return beside_demos(cfg, f"demos.warp{size}" + (f".from{source}px" if source else ""),
+    return beside_demos(s, f"demos.warp{size}" + (f".from{source}px" if source else ""),
                          "nvs.model.av_warp: the reprojection", build, replays=not recorded)
 
 
-def predicted_views(cfg: DictConfig, size: int) -> Path:
+def predicted_views(s: SynthSettings, size: int) -> Path:
     """:func:`reprojected_views` by the learned depth (``nvs.model.depth=learned``): the agent views
     of :func:`depth_buffer` reprojected by :func:`stage_depth`'s model, no depth read anywhere:
     ``demos.warp<size>[.from<source>px].depth-<model hash>`` beside ``demos.hdf5``."""
     from synih.modules.depth import load_depth
     from synih.training.depth_trainer import write_predicted_warps
 
-    depth_dir, source = stage_depth(cfg), av_source_size(cfg)
+    depth_dir, source = stage_depth(s), av_source_size(s)
 
     def build(src, path):
-        done = write_predicted_warps(depth_buffer(cfg), load_depth(depth_dir), path, size)
+        done = write_predicted_warps(depth_buffer(s), load_depth(depth_dir), path, size)
         return (f"[nvs] reprojected {done['frames']} agent views into the in-hand camera by the learned depth in "
                 f"{done['seconds']:.0f} s -> {path}")
 
     name = f"demos.warp{size}" + (f".from{source}px" if source else "") + f".depth-{depth_dir.parent.name}"
-    return beside_demos(cfg, name, "nvs.model.depth=learned: the reprojection", build, replays=False)
+    return beside_demos(s, name, "nvs.model.depth=learned: the reprojection", build, replays=False)
 
 
-def depth_buffer(cfg: DictConfig):
+def depth_buffer(s: SynthSettings):
     """The frames the depth model learns from: the demonstrations with their agent view at
     ``nvs.model.av_source_size`` (re-rendered from their states, RGB only; a recording's as
     recorded), the wrist camera's images and both cameras' poses."""
-    size = av_source_size(cfg)
+    size = av_source_size(s)
     if not size:
-        return demos_buffer(cfg)[0]
+        return demos_buffer(s.demos)[0]
     from synih.data.buffer import load_buffer
 
-    return load_buffer(rendered_demos(cfg, size))
+    return load_buffer(rendered_demos(s, size))
 
 
-def depth_configs(cfg: DictConfig):
+def depth_configs(s: SynthSettings):
     """(DepthConfig, DepthTrainerConfig) from ``depth`` (``preset``, ``model`` overrides, ``train``)."""
     from synih.modules.depth import DepthConfig
     from synih.training.depth_trainer import DepthTrainerConfig
 
-    node = cfg.get("depth") or {}
-    size = av_source_size(cfg) or image_hw(cfg)[0]
-    overrides = {k: v for k, v in (plain_values(node.get("model")) or {}).items() if v is not None}
-    model = DepthConfig.preset(str(node.get("preset", "small")), **{**overrides, "image_size": size})
-    train = dataclass_from(DepthTrainerConfig, node.get("train"), "depth.train", device=resolve_device(cfg.device),
-                           seed=int(cfg.nvs.get("seed", cfg.seed)))  # the synthesizer's seed: it is part of it
+    size = av_source_size(s) or s.demos.image_hw[0]
+    overrides = {k: v for k, v in s.depth.model.items() if v is not None}
+    model = DepthConfig.preset(s.depth.preset, **{**overrides, "image_size": size})
+    train = dataclass_from(DepthTrainerConfig, s.depth.train, "depth.train", device=s.artifacts.device,
+                           seed=int(s.depth.seed))
     return model, train
 
 
-def stage_depth(cfg: DictConfig) -> Path:
+def stage_depth(s: SynthSettings) -> Path:
     """Train (or reuse) the agent view's depth model (``nvs.model.depth=learned``) on the
     demonstrations' RGB pairs and poses alone (:mod:`synih.training.depth_trainer`); returns its
     model directory. Its held-out check against the simulator is :func:`depth_check`."""
     from synih.artifacts import Artifact
     from synih.training.depth_trainer import train_depth
 
-    buffer = depth_buffer(cfg)
-    model, train = depth_configs(cfg)
-    spec = {"task": cfg.task.name, "data": demos_buffer(cfg)[1], "model": model.to_dict(),
+    buffer = depth_buffer(s)
+    model, train = depth_configs(s)
+    spec = {"task": s.demos.task.name, "data": demos_buffer(s.demos)[1], "model": model.to_dict(),
             "train": {k: v for k, v in dataclasses.asdict(train).items() if k != "device"}}
-    art = Artifact(cfg.artifacts.root, "depth", spec)
+    art = Artifact(s.artifacts.root, "depth", spec)
     if art.done:
         if art.dir not in _REUSED_DEPTH:  # several stages ask for it: said once
             _REUSED_DEPTH.add(art.dir)
             print(f"[depth] reusing {art.dir}")
         return art.dir / "depth"
-    train_logged(cfg, art, f"depth-{cfg.task.name}", train.num_steps, "depth",
+    train_logged(s.artifacts.log, art, f"depth-{s.demos.task.name}", train.num_steps, "depth",
                  lambda d, logger: train_depth(buffer, model, train, d, logger=logger),
-                 f"[depth] trained the agent view's depth on {cfg.task.name}")
+                 f"[depth] trained the agent view's depth on {s.demos.task.name}")
     return art.dir / "depth"
 
 
 _REUSED_DEPTH: set = set()
 
 
-def depth_check(cfg: DictConfig, frames: int = 64) -> dict | None:
+def depth_check(s: SynthSettings, frames: int = 64) -> dict | None:
     """The learned depth against the simulator's on ``frames`` held-out frames (AbsRel, delta <
     1.25 on the pixels the wrist camera sees; :func:`synih.training.depth_trainer.depth_errors`),
     with the model's training seconds and its ms per frame; cached beside the model. None for a
@@ -191,13 +190,13 @@ def depth_check(cfg: DictConfig, frames: int = 64) -> dict | None:
     from synih.modules.depth import load_depth
     from synih.training.depth_trainer import depth_errors, reference_depth
 
-    depth_dir = stage_depth(cfg)
+    depth_dir = stage_depth(s)
     path = depth_dir.parent / f"depth_check{frames}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    buffer = depth_buffer(cfg)
+    buffer = depth_buffer(s)
     held = buffer.spaced_frames("valid" if "valid" in buffer.splits else "train", frames)
-    ref = reference_depth(demos_path(cfg), held, simulated=cfg.task.get("env_name") is not None)
+    ref = reference_depth(s.demos.path, held, simulated=s.demos.task.simulated)
     if ref is None:
         return None
     from synih import keys
@@ -219,32 +218,32 @@ def depth_check(cfg: DictConfig, frames: int = 64) -> dict | None:
     return record
 
 
-def rendered_demos(cfg: DictConfig, size: int) -> Path:
+def rendered_demos(s: SynthSettings, size: int) -> Path:
     """The task's demonstrations re-rendered from their states at ``size`` px, ``demos.<size>px.hdf5``
     beside ``demos.hdf5`` (:func:`beside_demos`)."""
     from synih.data.rerender import rerender
 
     def build(src, path):
-        done = rerender(src, path, image_size=size, workers=max(1, int(cfg.collect.workers)))  # atomic (DemoWriter)
+        done = rerender(src, path, image_size=size, workers=max(1, s.demos.workers))  # atomic (DemoWriter)
         return f"[nvs] rendered {done['demos']} demonstrations at {size} px in {done['seconds']:.0f} s -> {path}"
 
-    return beside_demos(cfg, f"demos.{size}px.hdf5", f"nvs.model.av_source_size={size}: the rendering", build)
+    return beside_demos(s, f"demos.{size}px.hdf5", f"nvs.model.av_source_size={size}: the rendering", build)
 
 
-def nvs_buffer(cfg: DictConfig):
+def nvs_buffer(s: SynthSettings):
     """The synthesizer's frames and the demonstrations' fingerprint: the task's buffer, its agent
     views taken from the demonstrations re-rendered at ``nvs.model.av_source_size`` where set
     (:class:`synih.data.buffer.FinerAgentView`), or reprojected into the in-hand camera with
     ``nvs.model.av_warp`` (:class:`synih.data.buffer.ReprojectedAgentView`); the in-hand target
     stays the policy's."""
-    buffer, fp = demos_buffer(cfg)
-    if av_warp(cfg):
+    buffer, fp = demos_buffer(s.demos)
+    if av_warp(s):
         from synih.data.buffer import ReprojectedAgentView
 
-        return ReprojectedAgentView(buffer, reprojected_views(cfg, buffer)), fp
-    size = av_source_size(cfg)
+        return ReprojectedAgentView(buffer, reprojected_views(s, buffer)), fp
+    size = av_source_size(s)
     if not size:
         return buffer, fp
     from synih.data.buffer import FinerAgentView, load_buffer
 
-    return FinerAgentView(buffer, load_buffer(rendered_demos(cfg, size))), fp
+    return FinerAgentView(buffer, load_buffer(rendered_demos(s, size))), fp

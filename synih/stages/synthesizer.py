@@ -4,12 +4,13 @@ shorter run of the same settings), the distilled student, and its held-out metri
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
 from omegaconf import DictConfig
 
-from synih.stages.common import dataclass_from, plain_values, resolve_device, run_dir, train_logged
+from synih.stages.common import dataclass_from, run_dir, train_logged
 from synih.stages.inputs import (
     av_warp,
     depth_check,
@@ -19,6 +20,7 @@ from synih.stages.inputs import (
     nvs_model_settings,
     stage_depth,
 )
+from synih.stages.settings import SynthSettings, settings_from
 
 # Sampler settings that never change the trained model (left out of its hash, so adding them kept old hashes).
 SAMPLER_SPEED_KEYS = ("guidance_steps", "amp", "attention", "compile")
@@ -51,25 +53,29 @@ def model_spec(model: dict | None) -> dict:
     return model
 
 
-def model_record(cfg: DictConfig) -> dict:
+def model_record(s: SynthSettings) -> dict:
     """``nvs=``'s preset and model settings as they shape the synthesizer (:func:`model_spec`);
     a reprojecting synthesizer's record names its depth source (``depth``: sensor | learned)."""
-    record = {"preset": cfg.nvs.preset, **model_spec(plain_values(cfg.nvs.model))}
-    if av_warp(cfg):
-        record["depth"] = depth_source(cfg)
+    record = {"preset": s.values["preset"], **model_spec(s.node("model"))}
+    if av_warp(s):
+        record["depth"] = depth_source(s)
     return record
 
 
-def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
+def nvs_spec(s: SynthSettings | DictConfig, data_fp: dict) -> dict:
     """What defines the trained synthesizer. ``nvs.distill`` and the sampler's speed flags are left
-    out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry."""
+    out, and ``sampler.name=student`` hashes as ``ddim``: the student reuses its teacher's entry.
+    A composed config stands for its settings (:func:`synih.stages.settings.settings_from`)."""
     from synih.stages.onpolicy import onpolicy_rounds
     from synih.stages.prior import pretrain_tasks
-    nvs = plain_values(cfg.nvs)
+
+    if isinstance(s, DictConfig):
+        s = settings_from(s).synth
+    nvs = copy.deepcopy(s.values)
     nvs.pop("distill", None)
-    if not pretrain_tasks(cfg):  # the settings at their defaults leave the hash as it was
+    if not pretrain_tasks(s):  # the settings at their defaults leave the hash as it was
         nvs.pop("pretrain", None)
-    if not onpolicy_rounds(cfg):
+    if not onpolicy_rounds(s):
         nvs.pop("onpolicy", None)
     elif isinstance(nvs.get("onpolicy"), dict) and nvs["onpolicy"].get("share") is None:
         nvs["onpolicy"].pop("share", None)  # uniform pooling: the key rounds had before the setting existed
@@ -88,88 +94,82 @@ def nvs_spec(cfg: DictConfig, data_fp: dict) -> dict:
             sampler["name"] = "ddim"
         nvs["sampler"] = sampler
     nvs.pop("seed", None)
-    return {"task": cfg.task.name, "data": data_fp, "nvs": nvs, "image_size": cfg.env.image_size, "seed": nvs_seed(cfg)}
+    return {"task": s.demos.task.name, "data": data_fp, "nvs": nvs, "image_size": s.demos.env.image_size, "seed": s.seed}
 
 
-def nvs_seed(cfg: DictConfig) -> int:
-    """The synthesizer's training seed, ``nvs.seed``: apart from the policies' ``seed``, so one
-    synthesizer serves every policy training seed of a task."""
-    return int(cfg.nvs.get("seed") or 0)
-
-
-def stage_distill(cfg: DictConfig) -> Path:
+def stage_distill(s: SynthSettings) -> Path:
     """Distil (or reuse) the few-step student of ``nvs=``'s trained model (``nvs.distill``); returns
     its model directory. The teacher comes from ``stage_nvs`` (trained or reused)."""
     from synih.artifacts import Artifact
     from synih.training.nvs_distill import DistillConfig, distill_nvs
 
-    teacher_dir = stage_nvs(cfg)
-    buffer, fp = nvs_buffer(cfg)
-    distill_cfg = dataclass_from(DistillConfig, cfg.nvs.get("distill"), "nvs.distill",
-                                 device=resolve_device(cfg.device), seed=nvs_seed(cfg))
-    spec = {"teacher": str(teacher_dir), "data": fp, "distill": plain_values(cfg.nvs.get("distill"))}
-    art = Artifact(cfg.artifacts.root, "nvs_student", spec)
+    teacher_dir = stage_nvs(s)
+    buffer, fp = nvs_buffer(s)
+    distill_cfg = dataclass_from(DistillConfig, s.node("distill"), "nvs.distill",
+                                 device=s.artifacts.device, seed=s.seed)
+    spec = {"teacher": str(teacher_dir), "data": fp, "distill": s.node("distill")}
+    art = Artifact(s.artifacts.root, "nvs_student", spec)
     if art.done:
         print(f"[distill] reusing {art.dir}")
         return art.dir / "nvs"
 
-    train_logged(cfg, art, f"distill-{cfg.task.name}-{cfg.nvs.name}", distill_cfg.num_steps, "nvs",
+    train_logged(s.artifacts.log, art, f"distill-{s.demos.task.name}-{s.name}", distill_cfg.num_steps, "nvs",
                  lambda d, logger: distill_nvs(buffer, teacher_dir, distill_cfg, d, logger=logger),
                  f"[distill] {distill_cfg.student_steps}-step student of {teacher_dir}")
     return art.dir / "nvs"
 
 
-def synthesizer_dir(cfg: DictConfig) -> Path:
+def synthesizer_dir(s: SynthSettings) -> Path:
     """The model the sampler config names: the distilled student for ``nvs.sampler.name=student``,
     else the trained synthesizer."""
-    if (cfg.nvs.get("sampler") or {}).get("name") == "student":
-        return stage_distill(cfg)
-    return stage_nvs(cfg)
+    if s.sampler.get("name") == "student":
+        return stage_distill(s)
+    return stage_nvs(s)
 
 
-def nvs_configs(cfg: DictConfig):
+def nvs_configs(s: SynthSettings):
     """(NVSConfig, NVSTrainerConfig) from ``nvs`` (each validated)."""
     from synih.modules.nvs import NVSConfig
     from synih.training.nvs_trainer import NVSTrainerConfig
 
-    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **nvs_model_settings(cfg))
-    trainer_cfg = dataclass_from(NVSTrainerConfig, cfg.nvs.train, "nvs.train", device=resolve_device(cfg.device),
-                                 seed=nvs_seed(cfg))
+    nvs_cfg = NVSConfig.preset(s.values["preset"], **nvs_model_settings(s))
+    trainer_cfg = dataclass_from(NVSTrainerConfig, s.train, "nvs.train", device=s.artifacts.device,
+                                 seed=s.seed)
     return nvs_cfg, trainer_cfg
 
 
-def stage_nvs(cfg: DictConfig) -> Path:
+def stage_nvs(s: SynthSettings) -> Path:
     """Train (or reuse) the synthesizer of ``nvs=``; returns its model directory."""
     from synih.artifacts import Artifact
     from synih.stages.onpolicy import onpolicy_rounds, stage_nvs_onpolicy
     from synih.stages.prior import pretrain_tasks, stage_nvs_prior
     from synih.training.nvs_trainer import train_nvs
 
-    if cfg.nvs.get("frozen"):  # the base synthesizer as it is (pretrained vs fine-tuned)
-        return frozen_nvs(cfg)
-    if onpolicy_rounds(cfg):
-        return stage_nvs_onpolicy(cfg)
-    buffer, fp = nvs_buffer(cfg)
-    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
-    spec = nvs_spec(cfg, fp)
-    if learned_depth(cfg):
-        spec["depth_model"] = stage_depth(cfg).parent.name  # its views are drawn by that model's depth
-    if pretrain_tasks(cfg):
-        base = stage_nvs_prior(cfg)
+    if s.frozen:  # the base synthesizer as it is (pretrained vs fine-tuned)
+        return frozen_nvs(s)
+    if onpolicy_rounds(s):
+        return stage_nvs_onpolicy(s)
+    buffer, fp = nvs_buffer(s)
+    base = s.base
+    spec = nvs_spec(s, fp)
+    if learned_depth(s):
+        spec["depth_model"] = stage_depth(s).parent.name  # its views are drawn by that model's depth
+    if pretrain_tasks(s):
+        base = stage_nvs_prior(s)
         spec["prior"] = base.parent.name  # the prior's own hash: its tasks' data and settings
-    art = Artifact(cfg.artifacts.root, "nvs", spec)
+    art = Artifact(s.artifacts.root, "nvs", spec)
     if art.done:
         print(f"[nvs] reusing {art.dir}")
         return art.dir / "nvs"
-    nvs_cfg, trainer_cfg = nvs_configs(cfg)
+    nvs_cfg, trainer_cfg = nvs_configs(s)
 
     def train(d: Path, logger):
         if trainer_cfg.lr_schedule in _CONSTANT_LR and trainer_cfg.time_budget_s is None:
             continue_shorter_run(art, d)
         return train_nvs(buffer, nvs_cfg if base is None else None, trainer_cfg, d, logger=logger, base_dir=base)
 
-    train_logged(cfg, art, f"nvs-{cfg.task.name}-{cfg.nvs.name}", trainer_cfg.num_steps, "nvs", train,
-                 f"[nvs] trained {cfg.nvs.name} on {cfg.task.name}")
+    train_logged(s.artifacts.log, art, f"nvs-{s.demos.task.name}-{s.name}", trainer_cfg.num_steps, "nvs", train,
+                 f"[nvs] trained {s.name} on {s.demos.task.name}")
     return art.dir / "nvs"
 
 
@@ -229,7 +229,7 @@ def continue_shorter_run(art, run_dir: Path) -> Path | None:
     return run_dir / "checkpoints" / source.name
 
 
-def frozen_nvs(cfg: DictConfig) -> Path:
+def frozen_nvs(s: SynthSettings) -> Path:
     """``nvs.base`` (or ``nvs.checkpoint``) used as it is, with no training on this task: a
     ``save_nvs`` directory is returned unchanged, a ZeroNVS ``.ckpt`` is converted once into an
     artifact that ``load_nvs`` reads. The "pretrained" arm of the pretrained-vs-fine-tuned ablation."""
@@ -238,9 +238,9 @@ def frozen_nvs(cfg: DictConfig) -> Path:
     from synih.stages.prior import pretrain_tasks, stage_nvs_prior
     from synih.training.nvs_trainer import load_base_model
 
-    if pretrain_tasks(cfg):
-        return stage_nvs_prior(cfg)
-    base = cfg.nvs.get("checkpoint") or cfg.nvs.get("base")
+    if pretrain_tasks(s):
+        return stage_nvs_prior(s)
+    base = s.base
     if not base:
         raise ValueError("nvs.frozen=true needs nvs.base=DIR, nvs.checkpoint=PATH or nvs.pretrain.tasks (the synthesizer "
                          "to use as it is)")
@@ -250,17 +250,17 @@ def frozen_nvs(cfg: DictConfig) -> Path:
         return path
     if not path.is_file():
         raise FileNotFoundError(f"nvs.base={path}: no such NVS directory or ZeroNVS .ckpt file")
-    nvs = {k: v for k, v in plain_values(cfg.nvs).items() if k != "onpolicy"}  # a frozen base is never trained further
+    nvs = {k: v for k, v in copy.deepcopy(s.values).items() if k != "onpolicy"}  # a frozen base is never trained further
     if isinstance(nvs.get("model"), dict) and nvs["model"].get("depth", "sensor") == "sensor":
         nvs["model"].pop("depth", None)  # the default leaves the key it had before the setting existed
-    art = Artifact(cfg.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": nvs})
-    nvs_cfg = NVSConfig.preset(cfg.nvs.preset, **nvs_model_settings(cfg))
+    art = Artifact(s.artifacts.root, "nvs", {"frozen": str(path.resolve()), "nvs": nvs})
+    nvs_cfg = NVSConfig.preset(s.values["preset"], **nvs_model_settings(s))
     art.build(lambda d: save_nvs(d / "nvs", load_base_model(path, nvs_cfg)))
     return art.dir / "nvs"
 
 
-def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
-    """Held-out PSNR / SSIM of the synthesizer in ``nvs_dir`` (``synthesizer_dir(cfg)``: the
+def nvs_offline_metrics(s: SynthSettings, nvs_dir: Path, buffer=None) -> dict:
+    """Held-out PSNR / SSIM of the synthesizer in ``nvs_dir`` (``synthesizer_dir(s)``: the
     student when the sampler names it) on the whole frame and the pixels that vary across the
     dataset, and of its two baselines (agent view resized, mean training in-hand image); with
     ``eval.nvs_hide_gripper`` also ``gripper_hidden``: the same scores when the agent view's
@@ -269,33 +269,33 @@ def nvs_offline_metrics(cfg: DictConfig, nvs_dir: Path, buffer=None) -> dict:
     from synih.nvs_eval import evaluate_nvs
     from synih.transforms import synthesis_kwargs
 
-    buffer = buffer if buffer is not None else nvs_buffer(cfg)[0]
-    kw = synthesis_kwargs(dict(plain_values(cfg.nvs.sampler) or {}))
+    buffer = buffer if buffer is not None else nvs_buffer(s)[0]
+    kw = synthesis_kwargs(s.sampler)
     m = evaluate_nvs(load_nvs(nvs_dir), buffer, split="valid", num_steps=kw["num_steps"], guidance_scale=kw["guidance_scale"],
-                     sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=int(cfg.eval.nvs_frames),
+                     sampler=kw["sampler"], guidance_steps=kw["guidance_steps"], max_frames=s.nvs_frames,
                      latency_steps=(), lpips=False,
-                     hide_gripper=None if av_warp(cfg) else cfg.eval.get("nvs_hide_gripper"),  # it reads no agent view
-                     hide_gripper_decoys=int(cfg.eval.get("nvs_hide_gripper_decoys") or 0))
+                     hide_gripper=None if av_warp(s) else s.hide_gripper,  # it reads no agent view
+                     hide_gripper_decoys=int(s.hide_gripper_decoys or 0))
     nvs, hidden = m["metrics"].pop("nvs"), m["metrics"].pop("nvs_gripper_hidden", None)
     scores = ("psnr", "ssim", "psnr_mask", "ssim_mask")
-    depth = {"depth": depth_check(cfg)} if learned_depth(cfg) else {}  # the learned depth against the simulator's
+    depth = {"depth": depth_check(s)} if learned_depth(s) else {}  # the learned depth against the simulator's
     return {**{k: nvs[k] for k in scores}, **({"gripper_hidden": {k: hidden[k] for k in scores}} if hidden else {}),
             "baselines": m["metrics"], "frames": m["frames"], "num_steps": m["num_steps"], **depth}
 
 
-def nvs_adaptation(cfg: DictConfig) -> str:
+def nvs_adaptation(s: SynthSettings) -> str:
     """How the run's synthesizer came to be: "scratch", "prior as is", "prior + lora|full" or
     "base + lora|full" (``nvs.base`` / ``nvs.checkpoint``)."""
     from synih.stages.prior import pretrain_tasks
-    finetune = (cfg.nvs.get("train") or {}).get("finetune", "full")
-    if pretrain_tasks(cfg):
-        return "prior as is" if cfg.nvs.get("frozen") else f"prior + {finetune}"
-    if cfg.nvs.get("base") or cfg.nvs.get("checkpoint"):
-        return "base as is" if cfg.nvs.get("frozen") else f"base + {finetune}"
+    finetune = s.train.get("finetune", "full")
+    if pretrain_tasks(s):
+        return "prior as is" if s.frozen else f"prior + {finetune}"
+    if s.base:
+        return "base as is" if s.frozen else f"base + {finetune}"
     return "scratch"
 
 
-def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
+def report_nvs(s: SynthSettings, nvs_dir: Path) -> Path:
     """``stage=nvs``'s record: the synthesizer's held-out metrics (``nvs_offline_metrics``) with
     what made it (task, prior tasks, adaptation, target demonstrations, steps), in
     ``nvs_metrics.json`` of the run directory; ``python -m synih.report`` tables and plots a
@@ -304,14 +304,14 @@ def report_nvs(cfg: DictConfig, nvs_dir: Path) -> Path:
     from synih.stages.onpolicy import onpolicy_rounds, onpolicy_settings
     from synih.stages.prior import pretrain_tasks
 
-    buffer = nvs_buffer(cfg)[0]
-    metrics = nvs_offline_metrics(cfg, nvs_dir, buffer)
-    available = 0 if cfg.nvs.get("frozen") else len(buffer.episodes("train"))  # a frozen base saw none
-    record = {"kind": "nvs_metrics", "task": cfg.task.name, "nvs": cfg.nvs.name, "profile": cfg.profile_name,
-              "prior_tasks": pretrain_tasks(cfg), "adaptation": nvs_adaptation(cfg),
-              "num_demos": cfg.nvs.train.get("num_demos"), "train_demos": int(cfg.nvs.train.get("num_demos") or available),
-              "train_steps": int(cfg.nvs.train.num_steps) + onpolicy_rounds(cfg) * onpolicy_settings(cfg)["num_steps"],
-              "onpolicy_rounds": onpolicy_rounds(cfg), "model": str(nvs_dir), **metrics}
+    buffer = nvs_buffer(s)[0]
+    metrics = nvs_offline_metrics(s, nvs_dir, buffer)
+    available = 0 if s.frozen else len(buffer.episodes("train"))  # a frozen base saw none
+    record = {"kind": "nvs_metrics", "task": s.demos.task.name, "nvs": s.name, "profile": s.profile,
+              "prior_tasks": pretrain_tasks(s), "adaptation": nvs_adaptation(s),
+              "num_demos": s.train.get("num_demos"), "train_demos": int(s.train.get("num_demos") or available),
+              "train_steps": int(s.train["num_steps"]) + onpolicy_rounds(s) * onpolicy_settings(s)["num_steps"],
+              "onpolicy_rounds": onpolicy_rounds(s), "model": str(nvs_dir), **metrics}
     path = run_dir() / "nvs_metrics.json"
     write_json(path, record)
     base = metrics["baselines"]["mean_train_ih"]

@@ -176,3 +176,28 @@ def test_default_threads_split_the_cores_between_concurrent_jobs():
     from synih.stages.threads import default_threads
 
     assert [default_threads(1, 2), default_threads(1, 16), default_threads(2, 16), default_threads(4, 2)] == [2, 16, 8, 1]
+
+
+def test_the_check_returns_each_stages_settings_with_the_config_subtrees_as_they_are():
+    """The stages read frozen settings built once; the subtrees artifact keys hash are the config's
+    plain values, and an earlier on-policy round differs in ``nvs.onpolicy.rounds`` alone."""
+    import dataclasses
+
+    from omegaconf import OmegaConf
+
+    from synih.stages.checks import check_config
+    from synih.stages.onpolicy import at_round
+
+    cfg = _compose("views=av_synih", "nvs.onpolicy.rounds=2", "nvs.model.av_warp=false", "nvs.model.av_source_size=0")
+    settings = check_config(cfg)
+    plain = lambda node: OmegaConf.to_container(node, resolve=True)  # noqa: E731
+    assert settings.synth.values == plain(cfg.nvs) and settings.policy.values == plain(cfg.policy)
+    assert settings.policy.synth is settings.synth is settings.eval.synth and settings.eval.policy is settings.policy
+    assert settings.demos.path == Path(cfg.data.root) / "lift" / "demos.hdf5" and settings.demos.image_hw == (cfg.env.image_size,) * 2
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        settings.synth.nvs_frames = 1  # type: ignore[misc]
+    earlier = at_round(settings.synth, 1)
+    assert earlier.values["onpolicy"] == {**plain(cfg.nvs.onpolicy), "rounds": 1}
+    assert {k: v for k, v in earlier.values.items() if k != "onpolicy"} == \
+        {k: v for k, v in settings.synth.values.items() if k != "onpolicy"}
+    assert settings.synth.values["onpolicy"]["rounds"] == 2 and earlier.artifacts.log.config["nvs"]["onpolicy"]["rounds"] == 1

@@ -203,7 +203,9 @@ def check_pipeline(device: torch.device, reduced: bool, timeout_s: int, keep: st
     stay there; models already in ``keep/data`` are reused, as train.py reuses its artifacts)."""
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(keep) if keep else Path(tmp)
-        args = [sys.executable, "train.py", "views=av_synih", "logger=none", f"device={device}", "threads=2",
+        # the check's own thread count: more threads than free cores spin instead of working
+        args = [sys.executable, "train.py", "views=av_synih", "logger=none", f"device={device}",
+                f"threads={torch.get_num_threads()}",
                 f"data.root={work}/data", f"hydra.run.dir={work}/run"]
         if reduced:
             args += ["profile=smoke"]

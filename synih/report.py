@@ -162,11 +162,17 @@ def _source_cells(results: list[dict]) -> dict[str, dict[str, dict]]:
 
 def direct_recovery(results: list[dict]) -> dict[str, float | None]:
     """task -> the share of the in-hand view's gain that acting on the synthesized view from the
-    first step keeps, ``(AV+Syn-IH direct - AV) / (AV+GT-IH - AV)`` of the seed means (1: all of it,
-    negative: worse than the agent view alone); None where that gain is under ``GAIN_MIN``. Only
-    tasks with all three in-hand sources (none, render, nvs) appear."""
-    return {task: recovery_share(m["nvs"]["mean"], m["none"]["mean"], m["render"]["mean"])
-            for task, m in _source_cells(results).items() if {"none", "render", "nvs"} <= m.keys()}
+    first step keeps, ``(AV+Syn-IH direct - AV) / (AV+GT-IH - AV)`` of the means over the training
+    seeds all three ran, so the arms compare the same seeds (1: all of it, negative: worse than
+    the agent view alone); None where that gain is under ``GAIN_MIN`` or no seed ran all three.
+    Only tasks with all three in-hand sources (none, render, nvs) appear."""
+    out = {}
+    for task, m in _source_cells(results).items():
+        if {"none", "render", "nvs"} <= m.keys():
+            rates = [dict(zip(m[s]["training_seeds"], m[s]["rates"])) for s in ("nvs", "none", "render")]
+            common = sorted(set.intersection(*(set(r) for r in rates)))
+            out[task] = recovery_share(*(float(np.mean([r[k] for k in common])) for r in rates)) if common else None
+    return out
 
 
 def in_hand_gain(results: list[dict]) -> dict[str, tuple[float, float | None]]:

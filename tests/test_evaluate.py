@@ -174,6 +174,8 @@ def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_sma
     assert "| lift | 0.75 ± 0.25 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 100% |" in table
     assert "| stack | 1.00 ± 0.00 | 1.00 ± 0.00 | 0.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | – |" in table
     assert direct_recovery(results[:2]) == {}  # no synthesized view: no column
+    more_av = build_results("can", "av", "fmp", seeds, np.array([[1, 1], [1, 1]]), in_hand_source="none", training_seed=1)
+    assert direct_recovery([*results[:3], more_av])["can"] == pytest.approx(-1 / 3)  # seed 1 ran AV alone: left out
     assert "direct recovery" not in format_results(results[:2])
 
 

@@ -132,7 +132,8 @@ def test_a_cancelled_data_parallel_job_resubmitted_resumes_from_its_checkpoint(s
     the newest checkpoint and finishes the artifact, which records the two processes."""
     data, sweep = tmp_path / "data", tmp_path / "sweep"
     smoke_run.copy_data(data, without=("policy", "eval"))
-    args = ("hydra.launcher.tasks_per_node=2", "stage=policy", "views=av", "policy.train.num_steps=40",
+    # a smoke step takes milliseconds: 390 steps after the first checkpoint outlast the scancel
+    args = ("hydra.launcher.tasks_per_node=2", "stage=policy", "views=av", "policy.train.num_steps=400",
             "policy.train.checkpoint_every=10", f"data.root={data}", f"hydra.sweep.dir={sweep}")
     launcher_log = tmp_path / "launcher.log"
     with open(launcher_log, "w") as log:
@@ -141,7 +142,7 @@ def test_a_cancelled_data_parallel_job_resubmitted_resumes_from_its_checkpoint(s
         deadline = time.monotonic() + 600
         while not list((data / "artifacts" / "policy").glob("*/checkpoints/step_*")):
             assert time.monotonic() < deadline and first.poll() is None, launcher_log.read_text()[-3000:]
-            time.sleep(0.2)
+            time.sleep(0.05)
         (job,) = jobs(sweep)
         subprocess.run(["scancel", job], env=slurm, check=True, timeout=30)
         assert settled_states(slurm, job) == {job: "CANCELLED"}
@@ -151,7 +152,7 @@ def test_a_cancelled_data_parallel_job_resubmitted_resumes_from_its_checkpoint(s
     (art,) = [d for d in (data / "artifacts" / "policy").iterdir() if d.is_dir()]
     assert not (art / "DONE").exists()
     saved = sorted(p.name for p in (art / "checkpoints").glob("step_*"))  # complete ones (a killed write leaves a .tmp)
-    assert saved and saved[-1] < "step_00000040", saved
+    assert saved and saved[-1] < "step_00000400", saved
 
     submit(slurm, *args)
     (new_job,) = jobs(sweep) - {job}
@@ -161,7 +162,7 @@ def test_a_cancelled_data_parallel_job_resubmitted_resumes_from_its_checkpoint(s
     resumed = re.search(r"\[policy\] resuming from (\S+)", log0)
     assert resumed and Path(resumed.group(1)).name == saved[-1] and "[policy] trained agentview fmp" in log0
     assert (art / "DONE").exists()
-    last = art / "checkpoints" / "step_00000040"
+    last = art / "checkpoints" / "step_00000400"
     assert json.loads((last / "config.json").read_text())["world_size"] == 2
 
 

@@ -63,7 +63,8 @@ def controls(av: dict, gtih: dict | None) -> dict[str, dict]:
 def aggregate(per_seed: dict[int, dict]) -> dict:
     """One table cell from its training seeds' entries (seed -> {rate, std, n, repeats, errors,
     nvs}): the mean and (population) std of the seeds' rates, or the one seed's rate and its std
-    over repeats (``one_seed``)."""
+    over repeats (``one_seed``); ``nvs`` is the lowest seed's synthesizer record, ``nvs_seeds``
+    every seed's that has one (a synthesizer retrained for another seed differs)."""
     seeds = sorted(per_seed)
     rates = np.array([per_seed[s]["rate"] for s in seeds])
     first = per_seed[seeds[0]]
@@ -71,7 +72,8 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
     return {"mean": float(rates.mean()), "std": float(first["std"] if one else rates.std()), "one_seed": one,
             "training_seeds": seeds, "rates": [float(x) for x in rates], "n": first["n"], "repeats": first["repeats"],
             "errors": sum(per_seed[s]["errors"] for s in seeds),
-            "nvs": next((per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]), None)}
+            "nvs": next((per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]), None),
+            "nvs_seeds": [per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]]}
 
 
 def entry(summary: dict, n: int, repeats: int, nvs: dict | None = None) -> dict:

@@ -213,6 +213,15 @@ def _cell_text(c: dict | None, marked: bool) -> str:
     return f"{c['mean']:.2f} ± {c['std']:.2f}{'¹' if marked and c['one_seed'] else ''}{err}"
 
 
+def _nvs_quality(records: list[dict]) -> str:
+    """PSNR / SSIM of a cell's synthesizers: one value, or the range where the training seeds'
+    synthesizers differ (one retrained on another machine gives other weights and scores)."""
+    def span(name: str, fmt: str) -> str:
+        lo, hi = min(r[name] for r in records), max(r[name] for r in records)
+        return format(lo, fmt) if format(lo, fmt) == format(hi, fmt) else f"{lo:{fmt}}–{hi:{fmt}}"
+    return f"{span('psnr', '.2f')} dB / {span('ssim', '.3f')}"
+
+
 def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the results table (tasks x view configs and the two-stage controls,
     ``mean ± std`` success over training seeds, the in-hand gain and the direct protocol's recovery
@@ -231,9 +240,10 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
         if recovery:
             share = recovery.get(t)
             row.append("–" if share is None else f"{share:.0%}")
-        nvs = next((cells[(t, lab)]["nvs"] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
+        cell = next((cells[(t, lab)] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
+        nvs = cell["nvs"] if cell else None
         row.append(synthesizer_label(nvs) if nvs else "–")
-        row.append(f"{nvs['psnr']:.2f} dB / {nvs['ssim']:.3f}" if nvs else "–")
+        row.append(_nvs_quality(cell["nvs_seeds"]) if nvs else "–")
         row.append(f"{nvs['ms_per_frame']:.1f}" if nvs and "ms_per_frame" in nvs else "–")
         rows.append(row)
     head = ["task", *labels, *(["in-hand gain"] if gain else []), *(["direct recovery"] if recovery else []),

@@ -184,17 +184,17 @@ def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_s
 
     seeds = [0, 1]
 
-    def one_seed(k, av, gtih, synih):
+    def one_seed(k, av, gtih, synih, psnr=20.0, ssim=0.8):
         # seed 0 as the files written before seeds and the training record were kept
         extra = {"training_seed": k, "trained_on": {"policy": {"precision": "fp32", "processor": "CPU X"}}} if k else {}
         return [build_results("can", "av", "fmp", seeds, np.array(av), in_hand_source="none", **extra),
                 build_results("can", "av_gtih", "fmp", seeds, np.array(gtih), in_hand_source="render", **extra),
                 build_results("can", "av_synih", "fmp", seeds, np.array(synih), av_only=np.array(av),
-                              in_hand_source="nvs", nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 5.0}, **extra)]
+                              in_hand_source="nvs", nvs={"psnr": psnr, "ssim": ssim, "ms_per_frame": 5.0}, **extra)]
 
     runs = (one_seed(0, [[0, 0], [0, 0]], [[1, 1], [1, 1]], [[1, 1], [1, 0]])     # AV 0.00, GT-IH 1.00, direct 0.75
             + one_seed(1, [[1, 0], [0, 0]], [[1, 1], [1, 0]], [[1, 1], [0, 0]])   # 0.25, 0.75, 0.50
-            + one_seed(2, [[1, 1], [0, 0]], [[1, 1], [1, 1]], [[1, 1], [1, 1]]))  # 0.50, 1.00, 1.00
+            + one_seed(2, [[1, 1], [0, 0]], [[1, 1], [1, 1]], [[1, 1], [1, 1]], 21.0, 0.7))  # 0.50, 1.00, 1.00; retrained synthesizer
     paths = [publish(r, tmp_path, "cpu") for r in runs]
     assert sorted(p.name for p in paths if p.name.startswith("av.")) == ["av.json", "av.seed1.json", "av.seed2.json"]
     loaded = load_results(tmp_path / "cpu")
@@ -209,6 +209,7 @@ def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_s
             f"{direct.mean():.2f} ± {direct.std():.2f} |") in table
     assert f"| {recovery:.0%} |" in table and "mean ± std over policy training seeds (3 per cell)" in table
     assert "policy training: fp32 on CPU X (training seed 1, 2); unrecorded (training seed 0)" in table
+    assert "| 20.00–21.00 dB / 0.700–0.800 |" in table  # the seeds' synthesizers differ: their range
     rows = [r.split(",") for r in (tmp_path / "report" / "results.csv").read_text().splitlines()]
     assert [r[2] for r in rows if r[1] == "av"] == ["0", "1", "2", "all"]
     bad = dict(runs[5], protocols={**runs[5]["protocols"], "two_stage": runs[2]["protocols"]["two_stage"]})

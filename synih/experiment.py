@@ -69,11 +69,11 @@ def aggregate(per_seed: dict[int, dict]) -> dict:
     rates = np.array([per_seed[s]["rate"] for s in seeds])
     first = per_seed[seeds[0]]
     one = len(seeds) == 1
+    synthesizers = [per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]]
     return {"mean": float(rates.mean()), "std": float(first["std"] if one else rates.std()), "one_seed": one,
             "training_seeds": seeds, "rates": [float(x) for x in rates], "n": first["n"], "repeats": first["repeats"],
             "errors": sum(per_seed[s]["errors"] for s in seeds),
-            "nvs": next((per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]), None),
-            "nvs_seeds": [per_seed[s]["nvs"] for s in seeds if per_seed[s]["nvs"]]}
+            "nvs": synthesizers[0] if synthesizers else None, "nvs_seeds": synthesizers}
 
 
 def entry(summary: dict, n: int, repeats: int, nvs: dict | None = None) -> dict:

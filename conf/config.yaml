@@ -24,6 +24,8 @@ task:                 # defaults shared by every task; a task file overrides onl
     policy_steps: 2000  # optimizer steps of each policy
     nvs_steps: 2000   # optimizer steps of the synthesizer (fixed: the same config gives the same model)
     max_steps: 200    # evaluation episode limit: >= 1.5x the expert's longest episode (Lift's policies take up to ~110 steps, its expert 54)
+    image_size: 64    # both cameras' renders (px), so the policy's images (paper: 84)
+    obs_horizon: 1    # observations the policy reads per query (paper: 2; ~1.3x per training step here)
 
 data:
   root: data          # demonstrations live in ${data.root}/<task>/demos.hdf5

@@ -30,14 +30,28 @@ def load_curves(root: str | Path) -> list[dict]:
     return load_records(root, "learning_curve")
 
 
+def curve_setting(c: dict) -> str:
+    """A curve's setting as a table cell: its demonstrations, image size and observation horizon
+    where it records them, and its arm (a curve without either ran the task's defaults)."""
+    s = c.get("setting")
+    text = f"{s['num_demos']} demos, {s['image_size'][0]} px, obs {s['obs_horizon']}" if s else "task defaults"
+    return f"{text} ({c['arm']})" if c.get("arm") else text
+
+
+def _curve_order(c: dict) -> tuple:
+    return c["task"], c["views"], c.get("arm") or ""
+
+
 def curve_table(curves: list[dict]) -> str:
-    """Markdown: one row per (task, view config), one column per checkpoint step, cells mean ± std."""
+    """Markdown: one row per (task, view config, setting), one column per checkpoint step, cells
+    mean ± std."""
     steps = sorted({p["step"] for c in curves for p in c["points"]})
-    lines = ["| task | views | " + " | ".join(f"step {s}" for s in steps) + " |", "|---|---|" + "---|" * len(steps)]
-    for c in sorted(curves, key=lambda c: (c["task"], c["views"])):
+    lines = ["| task | views | setting | " + " | ".join(f"step {s}" for s in steps) + " |",
+             "|---|---|---|" + "---|" * len(steps)]
+    for c in sorted(curves, key=_curve_order):
         at = {p["step"]: p for p in c["points"]}
         cells = [f"{at[s]['success_rate_mean']:.2f} ± {at[s]['success_rate_std']:.2f}" if s in at else "–" for s in steps]
-        lines.append(f"| {c['task']} | {c.get('label') or c['views']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {c['task']} | {c.get('label') or c['views']} | {curve_setting(c)} | " + " | ".join(cells) + " |")
     n = {(len(c["seeds"]), c["repeats"]) for c in curves}
     lines += ["", "success rate at each step checkpoint (EMA weights), mean ± std over repeats; "
               + ", ".join(f"{s} seeds x {r} repeats" for s, r in sorted(n))]
@@ -53,11 +67,12 @@ def curve_plot(curves: list[dict], path: Path) -> None:
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    for c in sorted(curves, key=lambda c: (c["task"], c["views"])):
+    for c in sorted(curves, key=_curve_order):
         pts = sorted(c["points"], key=lambda p: p["step"])
         x = np.array([p["step"] for p in pts])
         m, s = np.array([p["success_rate_mean"] for p in pts]), np.array([p["success_rate_std"] for p in pts])
-        ax.plot(x, m, marker="o", label=f"{c['task']} {c.get('label') or c['views']}")
+        arm = f" ({curve_setting(c)})" if c.get("arm") else ""
+        ax.plot(x, m, marker="o", label=f"{c['task']} {c.get('label') or c['views']}{arm}")
         ax.fill_between(x, m - s, m + s, alpha=0.2)
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("policy training steps")

@@ -172,6 +172,23 @@ def test_cli_refuses_demonstrations_of_another_task(tmp_path):
     assert demos.read_bytes() == before and sorted(p.name for p in (tmp_path / "can").iterdir()) == ["demos.hdf5"]
 
 
+def test_cli_refuses_demonstrations_rendered_at_another_size(tmp_path):
+    """32 px Lift demos under a config asking 48 px: one line naming the file and both sizes,
+    before the policy trains on images the evaluation's env would not render; nothing written."""
+    from synih.data.collect import collect_demos
+
+    demos = tmp_path / "lift" / "demos.hdf5"
+    collect_demos("Lift", demos, num_demos=1, image_size=32, workers=0, horizon=80, progress=False)
+    before = demos.read_bytes()
+    out = subprocess.run([sys.executable, "train.py", "task=lift", "profile=smoke", "stage=policy", "env.image_size=48",
+                          "logger=none", f"data.root={tmp_path}", f"hydra.run.dir={tmp_path / 'run'}"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and "Traceback" not in out.stderr + out.stdout
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {demos}: holds 32x32 px demonstrations, but env.image_size=48 ")
+    assert demos.read_bytes() == before and sorted(p.name for p in (tmp_path / "lift").iterdir()) == ["demos.hdf5"]
+
+
 def test_default_threads_split_the_cores_between_concurrent_jobs():
     from synih.stages.threads import default_threads
 

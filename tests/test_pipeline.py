@@ -211,6 +211,12 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
     assert "[policy] reusing" in out and "trained" not in out  # keep_checkpoints is not in the key
     assert "[curve] step 10:" in out and (tmp_path / "curve" / "curve.png").stat().st_size > 0
     assert json.loads((tmp_path / "results" / "curves" / "smoke" / "lift" / "av_gtih.json").read_text()) == curve
+    assert curve["setting"] == {"num_demos": 3, "image_size": [32, 32], "obs_horizon": 2} and curve["arm"] is None
+    # a setting beyond the task's defaults is kept apart under its arm, beside the default curve
+    train_cli(data, results, "views=av_gtih", "stage=curve", "policy.train.keep_checkpoints=5", "results.arm=wide",
+              f"hydra.run.dir={tmp_path / 'curve_arm'}")
+    arm = json.loads((tmp_path / "results" / "curves" / "smoke-wide" / "lift" / "av_gtih.json").read_text())
+    assert arm["arm"] == "wide" and arm["points"] == curve["points"]
 
     evaluated = train_cli(data, "views=av_gtih", "stage=eval", f"hydra.run.dir={tmp_path / 'eval'}")
     assert "[policy] reusing" in evaluated and "trained" not in evaluated
@@ -222,6 +228,7 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
     assert report.returncode == 0, report.stderr[-2000:]
     table = (tmp_path / "results" / "curves" / "curves.md").read_text()
     assert "| lift | " in table and "step 10" in table and "step 20" in table
+    assert "| 3 demos, 32 px, obs 2 | " in table and "| 3 demos, 32 px, obs 2 (wide) | " in table
 
 
 @pytest.mark.slow

@@ -2,16 +2,16 @@
 # Default: real but small settings for a 2-core CPU (the same code as profile=paper, smaller numbers).
 # Measured on Lift (2-core CPU): the dual-view FMP below reached 19/20 with the real in-hand view
 # and the AV-only one 16/20 after 2000 steps (~9 and ~6 min of training).
-# Sizes that depend on the task (demonstrations, training steps, episode limit) come from the task
-# file's `cpu:` block (shared defaults in config.yaml).
+# Sizes that depend on the task (demonstrations, training steps, episode limit, image size,
+# observation horizon) come from the task file's `cpu:` block (shared defaults in config.yaml).
 collect:
   num_demos: ${task.cpu.num_demos}
 env:
-  image_size: 64
+  image_size: ${task.cpu.image_size}
 task:
   pred_horizon: 16        # paper: 64 (RoboMimic) / 32 (MimicGen)
 policy:
-  obs_horizon: 1          # paper: 2 (costs ~1.5x per step here)
+  obs_horizon: ${task.cpu.obs_horizon}
   n_action_steps: 8
   width: 8                # ResNet-18 with 8 base channels (paper: 64)
   stem_pool: false        # keep a 4x4+ feature map at 64 px

@@ -68,17 +68,23 @@ def demo_count(path: Path) -> int:
 
 def check_demos_task(s: DemoSettings, path: Path) -> None:
     """Refuse a demonstration file of another env than the task's (e.g. Lift demos under
-    ``data.root/can``): a policy trained on it would be evaluated on the wrong task."""
-    from synih.data.validate import open_h5, read_env_args
+    ``data.root/can``): a policy trained on it would be evaluated on the wrong task; or rendered
+    at another size than ``env.image_size``: the policy would train on images the evaluation's
+    env does not render."""
+    from synih.data.hdf5 import open_dataset
 
     want = s.task.env_name
     if want is None:  # a real-robot task: its file names the recording, not a simulator env
         return
-    with open_h5(path) as f:
-        have = read_env_args(f, path)["env_name"]
+    with open_dataset(path) as reader:
+        have, hw = reader.env_args["env_name"], tuple(reader.image_hw)
     if have != want:
         raise ValueError(f"{path}: holds {have} demonstrations (data.attrs['env_args'].env_name), but task="
                          f"{s.task.name} runs {want}; move the file away or point data.root elsewhere")
+    if hw != s.image_hw:
+        raise ValueError(f"{path}: holds {hw[0]}x{hw[1]} px demonstrations, but env.image_size={s.env.image_size} "
+                         f"(task.cpu.image_size at profile=cpu); re-render them with synih.data.rerender.rerender, "
+                         f"or point data.root elsewhere")
 
 
 def demos_buffer(s: DemoSettings):

@@ -16,7 +16,8 @@ def stage_curve(e: EvalSettings) -> Path:
     its kept step checkpoints (their EMA weights), on the evaluation's seeds. Space and keep the
     checkpoints with ``policy.train.checkpoint_every`` / ``keep_checkpoints`` (neither changes the
     model, so neither is in its artifact key). Writes ``curve.json`` and ``curve.png`` in the run
-    directory and, with ``results.dir``, ``<dir>/curves/<profile>/<task>/<views>.json``."""
+    directory and, with ``results.dir``, ``<dir>/curves/<profile>[-<arm>]/<task>/<views>.json``
+    (``results.arm`` keeps a setting beyond the task's defaults apart, as results.json's layout does)."""
     from synih.evaluate import success_summary
     from synih.files import write_json
     from synih.modules.checkpoint import step_checkpoints
@@ -40,14 +41,22 @@ def stage_curve(e: EvalSettings) -> Path:
     curve = {"kind": "learning_curve", "task": task, "views": views.name, "backbone": e.policy.backbone["name"],
              "label": views.label, "profile": e.profile, "policy": entry.name,
              "num_steps": int(e.policy.values["train"]["num_steps"]), "seeds": trials["seeds"], "repeats": trials["repeats"],
-             "max_steps": trials["max_steps"], "points": points}
+             "max_steps": trials["max_steps"], "arm": e.results_arm, "setting": curve_setting(e), "points": points}
     path = run_dir() / "curve.json"
     write_json(path, curve)
     if e.results_dir:
-        copy = Path(e.results_dir) / "curves" / e.profile / task / f"{views.name}.json"
+        folder = e.profile + (f"-{e.results_arm}" if e.results_arm else "")
+        copy = Path(e.results_dir) / "curves" / folder / task / f"{views.name}.json"
         write_json(copy, curve)
         print(f"[curve] also -> {copy}")
     curve_plot([curve], run_dir() / "curve.png")
     print(curve_table([curve]))
     print(f"[curve] -> {path}, {run_dir() / 'curve.png'}")
     return path
+
+
+def curve_setting(e: EvalSettings) -> dict:
+    """What the policy learned from, the knobs a curve is read against: its demonstrations, image
+    size (px) and observation horizon."""
+    return {"num_demos": e.policy.demos.num_demos, "image_size": list(e.policy.demos.image_hw),
+            "obs_horizon": int(e.policy.values["obs_horizon"])}

@@ -30,7 +30,7 @@ def load_curves(root: str | Path) -> list[dict]:
     return load_records(root, "learning_curve")
 
 
-def curve_setting(c: dict) -> str:
+def setting_cell(c: dict) -> str:
     """A curve's setting as a table cell: its demonstrations, image size and observation horizon
     where it records them, and its arm (a curve without either ran the task's defaults)."""
     s = c.get("setting")
@@ -51,7 +51,7 @@ def curve_table(curves: list[dict]) -> str:
     for c in sorted(curves, key=_curve_order):
         at = {p["step"]: p for p in c["points"]}
         cells = [f"{at[s]['success_rate_mean']:.2f} ± {at[s]['success_rate_std']:.2f}" if s in at else "–" for s in steps]
-        lines.append(f"| {c['task']} | {c.get('label') or c['views']} | {curve_setting(c)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {c['task']} | {c.get('label') or c['views']} | {setting_cell(c)} | " + " | ".join(cells) + " |")
     n = {(len(c["seeds"]), c["repeats"]) for c in curves}
     lines += ["", "success rate at each step checkpoint (EMA weights), mean ± std over repeats; "
               + ", ".join(f"{s} seeds x {r} repeats" for s, r in sorted(n))]
@@ -71,7 +71,7 @@ def curve_plot(curves: list[dict], path: Path) -> None:
         pts = sorted(c["points"], key=lambda p: p["step"])
         x = np.array([p["step"] for p in pts])
         m, s = np.array([p["success_rate_mean"] for p in pts]), np.array([p["success_rate_std"] for p in pts])
-        arm = f" ({curve_setting(c)})" if c.get("arm") else ""
+        arm = f" ({setting_cell(c)})" if c.get("arm") else ""
         ax.plot(x, m, marker="o", label=f"{c['task']} {c.get('label') or c['views']}{arm}")
         ax.fill_between(x, m - s, m + s, alpha=0.2)
     ax.set_ylim(0, 1.05)

@@ -71,13 +71,17 @@ def check_demos_task(s: DemoSettings, path: Path) -> None:
     ``data.root/can``): a policy trained on it would be evaluated on the wrong task; or rendered
     at another size than ``env.image_size``: the policy would train on images the evaluation's
     env does not render."""
-    from synih.data.hdf5 import open_dataset
+    from synih.data import schema
+    from synih.data.validate import open_h5, read_env_args
 
     want = s.task.env_name
     if want is None:  # a real-robot task: its file names the recording, not a simulator env
         return
-    with open_dataset(path) as reader:
-        have, hw = reader.env_args["env_name"], tuple(reader.image_hw)
+    with open_h5(path) as f:  # the attributes and one shape: loading the buffer validates the rest
+        have = read_env_args(f, path)["env_name"]
+        demos = schema.sorted_demo_names(f["data"].keys())
+        image = f["data"][demos[0]].get(schema.IMAGE_FIELDS[0].name) if demos else None
+        hw = s.image_hw if image is None else tuple(image.shape[1:3])
     if have != want:
         raise ValueError(f"{path}: holds {have} demonstrations (data.attrs['env_args'].env_name), but task="
                          f"{s.task.name} runs {want}; move the file away or point data.root elsewhere")

@@ -341,8 +341,8 @@ def arm_rows(arms: dict[str, list[dict]]) -> list[dict]:
     direct recovery ``(direct - AV) / (AV+GT-IH - AV)`` (None under ``GAIN_MIN``), the
     synthesizer's held-out PSNR (whole frame, varying pixels) and, where recorded, its PSNR along
     the policy's own trials (``nvs.closed_loop``)."""
-    def by_source(results):
-        return {(r["task"], r.get("in_hand_source")): r for r in results}
+    def by_source(results):  # training seed 0's: every arm and its reference on the same policies
+        return {(r["task"], r.get("in_hand_source")): r for r in results if training_seed(r) == 0}
 
     default = by_source(arms["default"])
     rows = []

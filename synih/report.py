@@ -206,11 +206,22 @@ def synthesizer_label(nvs: dict | None) -> str:
     return "reprojected" if model.get("av_warp") else "crop" if model.get("av_crop") else "agent view"
 
 
-def _cell_text(c: dict | None, marked: bool) -> str:
+def _superscript(n: int) -> str:
+    return "".join("⁰¹²³⁴⁵⁶⁷⁸⁹"[int(d)] for d in str(n))
+
+
+def _seed_mark(c: dict, full: int) -> str:
+    """A cell with fewer training seeds than the table's fullest cell carries their count as a
+    superscript (``¹``: one seed, its ± over evaluation repeats; ``²``: two seeds)."""
+    n = len(c["training_seeds"])
+    return _superscript(n) if 0 < n < full else ""
+
+
+def _cell_text(c: dict | None, full: int) -> str:
     if c is None:
         return "–"
     err = f" ({c['errors']} err)" if c["errors"] else ""
-    return f"{c['mean']:.2f} ± {c['std']:.2f}{'¹' if marked and c['one_seed'] else ''}{err}"
+    return f"{c['mean']:.2f} ± {c['std']:.2f}{_seed_mark(c, full)}{err}"
 
 
 def _nvs_quality(records: list[dict]) -> str:
@@ -226,14 +237,16 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the results table (tasks x view configs and the two-stage controls,
     ``mean ± std`` success over training seeds, the in-hand gain and the direct protocol's recovery
     of it where all three sources ran, NVS metrics), as strings; shared by the Markdown table and
-    the W&B table. With several training seeds in the table, a one-seed cell is marked ``¹``."""
+    the W&B table. With several training seeds in the table, a cell with fewer than the fullest
+    cell's carries their count (``¹``, ``²``)."""
     cells, labels = _cells(results)
     marked = any(not c["one_seed"] for c in cells.values())
+    full = max(len(c["training_seeds"]) for c in cells.values()) if marked else 0
     recovery, gain = direct_recovery(results), in_hand_gain(results) if marked else {}
     tasks = sorted({t for t, _ in cells})
     rows = []
     for t in tasks:
-        row = [t, *(_cell_text(cells.get((t, lab)), marked) for lab in labels)]
+        row = [t, *(_cell_text(cells.get((t, lab)), full) for lab in labels)]
         if gain:
             g = gain.get(t)
             row.append("–" if g is None else f"{g[0]:+.2f}" + ("" if g[1] is None else f" ± {g[1]:.2f}"))
@@ -264,8 +277,8 @@ def format_results(results: list[dict]) -> str:
         counts = sorted({len(c["training_seeds"]) for c in cells.values()})
         lines.append(f"success rate, mean ± std over policy training seeds ({'/'.join(map(str, counts))} per cell); "
                      f"each seed evaluated on {trials}"
-                     + ("; ¹ one training seed: ± over evaluation repeats" if any(c["one_seed"] for c in cells.values())
-                        else ""))
+                     + "".join("; ¹ one training seed: ± over evaluation repeats" if n == 1 else f"; {_superscript(n)} {n} training seeds"
+                               for n in counts[:-1]))
     else:
         lines.append("success rate, mean ± std over repeats; " + trials)
     trained = trained_in(results)

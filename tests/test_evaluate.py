@@ -180,7 +180,7 @@ def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_sma
 
 
 def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_spread(tmp_path):
-    from synih.report import check_consistency, in_hand_gain, load_results, main, publish
+    from synih.report import check_consistency, format_results, in_hand_gain, load_results, main, publish
 
     seeds = [0, 1]
 
@@ -210,6 +210,10 @@ def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_s
     assert f"| {recovery:.0%} |" in table and "mean ± std over policy training seeds (3 per cell)" in table
     assert "policy training: fp32 on CPU X (training seed 1, 2); unrecorded (training seed 0)" in table
     assert "| 20.00–21.00 dB / 0.700–0.800 |" in table  # the seeds' synthesizers differ: their range
+    partial = format_results([r for r in loaded if (r["views"], r.get("training_seed")) != ("av_synih", 2)])
+    assert f"| {direct[:2].mean():.2f} ± {direct[:2].std():.2f}² |" in partial  # two seeds of three: marked
+    assert f"| {av.mean():.2f} ± {av.std():.2f} |" in partial and "(2/3 per cell)" in partial
+    assert partial.count("²") == 5 and "; ² 2 training seeds" in partial  # direct, two-stage, both controls, the key
     rows = [r.split(",") for r in (tmp_path / "report" / "results.csv").read_text().splitlines()]
     assert [r[2] for r in rows if r[1] == "av"] == ["0", "1", "2", "all"]
     bad = dict(runs[5], protocols={**runs[5]["protocols"], "two_stage": runs[2]["protocols"]["two_stage"]})

@@ -214,7 +214,7 @@ def _seed_mark(c: dict, full: int) -> str:
     """A cell with fewer training seeds than the table's fullest cell carries their count as a
     superscript (``¹``: one seed, its ± over evaluation repeats; ``²``: two seeds)."""
     n = len(c["training_seeds"])
-    return _superscript(n) if 0 < n < full else ""
+    return _superscript(n) if n < full else ""
 
 
 def _cell_text(c: dict | None, full: int) -> str:
@@ -240,8 +240,8 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     the W&B table. With several training seeds in the table, a cell with fewer than the fullest
     cell's carries their count (``¹``, ``²``)."""
     cells, labels = _cells(results)
-    marked = any(not c["one_seed"] for c in cells.values())
-    full = max(len(c["training_seeds"]) for c in cells.values()) if marked else 0
+    full = max((len(c["training_seeds"]) for c in cells.values()), default=0)
+    marked = full > 1
     recovery, gain = direct_recovery(results), in_hand_gain(results) if marked else {}
     tasks = sorted({t for t, _ in cells})
     rows = []
@@ -277,8 +277,8 @@ def format_results(results: list[dict]) -> str:
         counts = sorted({len(c["training_seeds"]) for c in cells.values()})
         lines.append(f"success rate, mean ± std over policy training seeds ({'/'.join(map(str, counts))} per cell); "
                      f"each seed evaluated on {trials}"
-                     + "".join("; ¹ one training seed: ± over evaluation repeats" if n == 1 else f"; {_superscript(n)} {n} training seeds"
-                               for n in counts[:-1]))
+                     + "".join("; ¹ one training seed: ± over evaluation repeats" if n == 1
+                               else f"; {_superscript(n)} {n} training seeds" for n in counts[:-1]))
     else:
         lines.append("success rate, mean ± std over repeats; " + trials)
     trained = trained_in(results)

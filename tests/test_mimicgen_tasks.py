@@ -181,6 +181,16 @@ def _place_mug(env, drawer=0.0, offset=(0.0, 0.0, 0.0), tilt=0.0):
     env.sim.forward()
 
 
+@pytest.mark.parametrize("name, kw, key", [
+    ("Coffee", {"pod_x_range": (0.1, 0.0)}, "pod_x_range"),
+    ("Coffee", {"machine_yaw_range": (0.0,)}, "machine_yaw_range"),
+    ("MugCleanup", {"cabinet_y_range": (0.3, 0.2)}, "cabinet_y_range"),
+])
+def test_placement_range_rejected_by_name(name, kw, key):
+    with pytest.raises(ValueError, match=f"^{key}: expected \\(low, high\\)"):
+        _make(name, **kw)
+
+
 def test_mug_reset_in_ranges(mug):
     (cx, cy, _), (mx, my, _) = mug.cabinet_ranges, mug.mug_ranges
     for _ in range(3):

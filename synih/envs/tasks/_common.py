@@ -47,6 +47,20 @@ class TableTask:
         self.reward_shaping = False
         self.use_object_obs = use_object_obs
 
+    @staticmethod
+    def _placement_ranges(prop: str, x_range, y_range, yaw_range) -> tuple[tuple, tuple, tuple]:
+        """Validated (low, high) ranges of a prop's table placement (m, m, rad), as tuples."""
+        ranges = (tuple(x_range), tuple(y_range), tuple(yaw_range))
+        for axis, rng in zip(("x", "y", "yaw"), ranges):
+            if len(rng) != 2 or rng[0] > rng[1]:
+                raise ValueError(f"{prop}_{axis}_range: expected (low, high) with low <= high, got {rng!r}")
+        return ranges
+
+    def _default_placement(self, prop, ranges) -> None:
+        """Puts a fixed prop at the centre of its x/y ranges on the table top until reset samples."""
+        x, y = np.mean(ranges[0]), np.mean(ranges[1])
+        prop.get_obj().set("pos", f"{x} {y} {self.table_offset[2]}")
+
     def _build_arena(self) -> TableArena:
         """Places the robot base at the table edge and returns the table arena at the origin."""
         xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])

@@ -52,13 +52,8 @@ class Coffee(TableTask, ManipulationEnv):
         **kwargs,
     ):
         self._init_table(robots, table_full_size, table_friction, reward_scale, reward_shaping, use_object_obs)
-        for name, rng in (("machine_x_range", machine_x_range), ("machine_y_range", machine_y_range),
-                          ("machine_yaw_range", machine_yaw_range), ("pod_x_range", pod_x_range),
-                          ("pod_y_range", pod_y_range), ("pod_yaw_range", pod_yaw_range)):
-            if len(rng) != 2 or rng[0] > rng[1]:
-                raise ValueError(f"{name}: expected (low, high) with low <= high, got {rng!r}")
-        self.machine_ranges = (tuple(machine_x_range), tuple(machine_y_range), tuple(machine_yaw_range))
-        self.pod_ranges = (tuple(pod_x_range), tuple(pod_y_range), tuple(pod_yaw_range))
+        self.machine_ranges = self._placement_ranges("machine", machine_x_range, machine_y_range, machine_yaw_range)
+        self.pod_ranges = self._placement_ranges("pod", pod_x_range, pod_y_range, pod_yaw_range)
         self.geometry = CoffeeGeometry()
         kwargs.setdefault("initialization_noise", "default")
         super().__init__(robots=robots, horizon=horizon, **kwargs)
@@ -73,9 +68,7 @@ class Coffee(TableTask, ManipulationEnv):
             name="pod", size=[g.pod_radius, g.pod_half_height], rgba=AMBER, density=500.0,
             friction=[1.5, 0.005, 0.0001], solref=[0.01, 1.0], solimp=[0.95, 0.99, 0.001],
         )
-        # Default placement (the fixed machine keeps it until reset samples a new one).
-        self.machine.get_obj().set("pos", f"{np.mean(self.machine_ranges[0])} {np.mean(self.machine_ranges[1])} "
-                                          f"{self.table_offset[2]}")
+        self._default_placement(self.machine, self.machine_ranges)
         self.model = ManipulationTask(
             mujoco_arena=arena,
             mujoco_robots=[robot.robot_model for robot in self.robots],

@@ -51,13 +51,8 @@ class MugCleanup(TableTask, ManipulationEnv):
         **kwargs,
     ):
         self._init_table(robots, table_full_size, table_friction, reward_scale, reward_shaping, use_object_obs)
-        for name, rng in (("cabinet_x_range", cabinet_x_range), ("cabinet_y_range", cabinet_y_range),
-                          ("cabinet_yaw_range", cabinet_yaw_range), ("mug_x_range", mug_x_range),
-                          ("mug_y_range", mug_y_range), ("mug_yaw_range", mug_yaw_range)):
-            if len(rng) != 2 or rng[0] > rng[1]:
-                raise ValueError(f"{name}: expected (low, high) with low <= high, got {rng!r}")
-        self.cabinet_ranges = (tuple(cabinet_x_range), tuple(cabinet_y_range), tuple(cabinet_yaw_range))
-        self.mug_ranges = (tuple(mug_x_range), tuple(mug_y_range), tuple(mug_yaw_range))
+        self.cabinet_ranges = self._placement_ranges("cabinet", cabinet_x_range, cabinet_y_range, cabinet_yaw_range)
+        self.mug_ranges = self._placement_ranges("mug", mug_x_range, mug_y_range, mug_yaw_range)
         self.geometry = DrawerGeometry()
         kwargs.setdefault("initialization_noise", "default")
         super().__init__(robots=robots, horizon=horizon, **kwargs)
@@ -68,8 +63,7 @@ class MugCleanup(TableTask, ManipulationEnv):
         arena = self._build_arena()
         self.cabinet = DrawerCabinetObject(name="cabinet", geometry=self.geometry)
         self.mug = MugObject(name="mug", geometry=self.geometry)
-        self.cabinet.get_obj().set("pos", f"{np.mean(self.cabinet_ranges[0])} {np.mean(self.cabinet_ranges[1])} "
-                                          f"{self.table_offset[2]}")
+        self._default_placement(self.cabinet, self.cabinet_ranges)
         self.model = ManipulationTask(
             mujoco_arena=arena,
             mujoco_robots=[robot.robot_model for robot in self.robots],

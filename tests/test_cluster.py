@@ -93,7 +93,8 @@ def policies(data: Path) -> dict[tuple[str, ...], Path]:
 @pytest.mark.slow  # two smoke pipelines as Slurm jobs, one collecting while the other waits: ~2 min
 def test_a_sweep_runs_as_slurm_jobs_that_share_one_data_root(slurm, smoke_run, tmp_path):
     """views=av,av_synih: two Slurm jobs at once on one data root without its demonstrations and
-    policies. One collects while the other waits on the file's lock; the synthesizer (copied) is
+    policies. One collects while the other waits on the file's lock (or, when Slurm starts it after
+    the collection ended, reuses the file); the synthesizer (copied) is
     reused; each policy key is trained once though both jobs need the AV-only one; each job writes
     its results.json."""
     from synih.data.buffer import fingerprint
@@ -108,8 +109,10 @@ def test_a_sweep_runs_as_slurm_jobs_that_share_one_data_root(slurm, smoke_run, t
     assert settled_states(slurm, job_ids[0].split("_")[0]) == dict.fromkeys(job_ids, "COMPLETED")
     logs = [job_log(sweep, j) for j in job_ids]
 
-    assert sum("[collect] 3 demos of lift" in log for log in logs) == 1  # one collection...
-    assert sum("waiting for the collection of" in log for log in logs) == 1  # ...the other job waited for it
+    collected = ["[collect] 3 demos of lift" in log for log in logs]
+    assert sum(collected) == 1  # one collection; the other job waited on its lock, or (started later) reused it
+    other = logs[collected.index(False)]
+    assert "waiting for the collection of" in other or "[collect] reusing" in other, other[-2000:]
     assert fingerprint(data / "lift" / "demos.hdf5") == fingerprint(smoke_run.data / "lift" / "demos.hdf5")
     assert not any("[nvs] trained" in log for log in logs) and len(list((data / "artifacts" / "nvs").glob("*/DONE"))) == 1
     built = policies(data)

@@ -90,9 +90,9 @@ def policies(data: Path) -> dict[tuple[str, ...], Path]:
     return {tuple(json.loads((d / "spec.json").read_text())["cameras"]): d for d in built}
 
 
-@pytest.mark.slow  # two smoke pipelines as Slurm jobs, one collecting while the other waits: ~2 min
+@pytest.mark.slow  # two smoke pipelines as the Slurm jobs of one array on one data root: ~2 min
 def test_a_sweep_runs_as_slurm_jobs_that_share_one_data_root(slurm, smoke_run, tmp_path):
-    """views=av,av_synih: two Slurm jobs at once on one data root without its demonstrations and
+    """views=av,av_synih: two Slurm jobs of one array on one data root without its demonstrations and
     policies. One collects while the other waits on the file's lock (or, when Slurm starts it after
     the collection ended, reuses the file); the synthesizer (copied) is
     reused; each policy key is trained once though both jobs need the AV-only one; each job writes

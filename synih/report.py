@@ -83,11 +83,15 @@ def publish(results: dict, root: str | Path, profile: str, arm: str | None = Non
     for seed K (atomically, replacing an earlier copy)."""
     from synih.files import write_json
 
-    folder = f"{profile}-{arm}" if arm else profile
-    seed = int(results.get("training_seed") or 0)
-    path = Path(root) / folder / results["task"] / f"{results['views']}{f'.seed{seed}' if seed else ''}.json"
+    path = published_path(root, profile, results["task"], results["views"], training_seed(results), arm)
     write_json(path, {k: v for k, v in results.items() if not k.startswith("_")})
     return path
+
+
+def published_path(root: str | Path, profile: str, task: str, views: str, seed: int = 0, arm: str | None = None) -> Path:
+    """Where :func:`publish` puts the results of ``views`` on ``task`` at policy training ``seed``."""
+    folder = f"{profile}-{arm}" if arm else profile
+    return Path(root) / folder / task / f"{views}{f'.seed{seed}' if seed else ''}.json"
 
 
 def check_consistency(results: list[dict]) -> list[str]:

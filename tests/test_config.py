@@ -74,6 +74,8 @@ BAD_SETTINGS = [  # override -> the one line that names it
     ("nvs.pretrain.num_steps=0", "config nvs.pretrain.num_steps=0: expected an integer >= 1 (or null)"),
     ("nvs.train.hide_gripper_prob=1.5", "config nvs.train.hide_gripper_prob=1.5: expected a number >= 0.0 and <= 1.0"),
     ("eval.nvs_hide_gripper=0", "config eval.nvs_hide_gripper=0: expected a number >= 0.01 and <= 1.0 (or null)"),
+    ("eval.av_only=cache", "config eval.av_only='cache': expected one of ('run', 'results')"),
+    ("eval.av_only=results", "config eval.av_only=results reads the AV run's committed results: set results.dir"),
 ]
 
 
@@ -90,6 +92,14 @@ def test_a_recording_is_reprojected_from_its_recorded_depth_at_its_recorded_size
     from synih.stages.checks import check_config
 
     check_config(_compose("views=av_synih", "task=strawberry", "nvs.model.av_source_size=0"))
+
+
+def test_only_a_synthesized_view_reads_its_av_only_trials_from_the_committed_results():
+    from synih.stages.checks import check_config
+
+    with pytest.raises(ValueError, match="views=av_gtih runs no two-stage protocol"):
+        check_config(_compose("views=av_gtih", "eval.av_only=results", "results.dir=results"))
+    assert check_config(_compose("views=av_synih", "eval.av_only=results", "results.dir=results")).eval.av_only == "results"
 
 
 ONPOLICY = [

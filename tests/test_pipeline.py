@@ -145,6 +145,43 @@ def test_multirun_over_views_shares_models_across_jobs_and_gathers_one_table(smo
 
 
 @pytest.mark.slow
+def test_two_stage_reads_the_committed_av_trials_on_a_machine_without_the_av_policy(smoke_run, tmp_path):
+    """`eval.av_only=results`: the two-stage protocol takes its AV-only trials from the AV run's
+    committed results (same setup, same AV policy by its recorded artifact hash) instead of
+    training and evaluating the AV policy again; they are the trials running it gives, the file
+    is named in results.json, and a file of another setup is a one-line error naming it."""
+    import shutil
+
+    from synih.artifacts import find
+
+    data, results = smoke_run.copy_data(tmp_path / "data"), f"results.dir={tmp_path / 'results'}"
+    train_cli(data, results, "views=av", f"hydra.run.dir={tmp_path / 'av'}")  # reuses the AV policy and its trials
+    committed = tmp_path / "results" / "smoke" / "lift" / "av.json"
+    av = json.loads(committed.read_text())
+    (av_policy,) = find(tmp_path / "data" / "artifacts", "policy", cameras=["agentview"])
+    assert av["artifacts"] == {"policy": av_policy.name}
+    shutil.rmtree(av_policy)  # a machine with the synthesizer and the dual-view policy only
+    shutil.rmtree(tmp_path / "data" / "artifacts" / "eval")
+
+    out = train_cli(data, results, "views=av_synih", "eval.av_only=results", f"hydra.run.dir={tmp_path / 'synih'}")
+    assert "trained" not in out and f"[eval] AV-only trials read from {committed}" in out, out
+    assert not (av_policy / "DONE").exists()  # nor was it trained again
+    res = json.loads((tmp_path / "synih" / "results.json").read_text())
+    two = res["protocols"]["two_stage"]
+    assert two["av_only"]["from"] == str(committed) and two["av_only"]["success"] == av["success"]
+    assert two["av_only"]["success"] == smoke_run.results["protocols"]["two_stage"]["av_only"]["success"]
+    assert res["artifacts"] == {"policy": smoke_run.results["artifacts"]["policy"], "av_only": av_policy.name}
+    assert res["trained_on"]["av_only"] == av["trained_on"]["policy"]
+
+    committed.write_text(json.dumps({**av, "max_steps": av["max_steps"] + 1}))
+    other = subprocess.run([sys.executable, "train.py", "profile=smoke", "logger=none", "threads=1", data, results,
+                            "views=av_synih", "eval.av_only=results", f"hydra.run.dir={tmp_path / 'other'}"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert other.returncode != 0 and "Traceback" not in other.stdout + other.stderr
+    assert f"{committed} has max_steps={av['max_steps'] + 1}, this run's is {av['max_steps']}" in other.stderr
+
+
+@pytest.mark.slow
 def test_joblib_launcher_runs_jobs_concurrently_with_the_results_they_get_alone(smoke_run, tmp_path):
     """Two smoke jobs at once on one data root (collection and models shared under locks), each
     with the trials it gets when it runs alone on a root of its own (the session's smoke run,

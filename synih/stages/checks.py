@@ -18,6 +18,7 @@ IN_HAND_SOURCES = ("none", "render", "nvs")
 
 
 SAMPLER_NAMES = ("ddim", "dpm", "student")
+AV_ONLY_SOURCES = ("run", "results")
 
 
 def setting(cfg: DictConfig, key: str, kind=int, low=None, high=None, none_ok: bool = False):
@@ -65,6 +66,7 @@ def check_config(cfg: DictConfig) -> Settings:
     setting(cfg, "eval.nvs_hide_gripper_decoys", int, 0, none_ok=True)
     if cfg.policy.train.get("synth_ih_prob") is not None:
         setting(cfg, "policy.train.synth_ih_prob", float, 0.0, 1.0)
+    check_av_only(cfg)
     if cfg.stage == "curve" and cfg.task.get("env_name") is None:
         raise ValueError(f"stage=curve: task={cfg.task.name} has no simulator to evaluate checkpoints on")
     if cfg.views.get("in_hand_source") not in IN_HAND_SOURCES:
@@ -96,6 +98,19 @@ def check_config(cfg: DictConfig) -> Settings:
         setting(cfg, "nvs.sampler.num_steps", int, 1, none_ok=True)
         setting(cfg, "nvs.sampler.guidance_scale", float, 0.0, none_ok=True)
     return settings
+
+
+def check_av_only(cfg: DictConfig) -> None:
+    """``eval.av_only``: run, or results where there is a two-stage protocol and a results.dir to read."""
+    value = cfg.eval.get("av_only", "run")
+    if value not in AV_ONLY_SOURCES:
+        raise ValueError(f"config eval.av_only={value!r}: expected one of {AV_ONLY_SOURCES}")
+    if value == "results":
+        if cfg.views.get("in_hand_source") != "nvs":
+            raise ValueError(f"config eval.av_only=results: views={cfg.views.name} runs no two-stage protocol "
+                             "(its AV-only trials are for a synthesized in-hand view: views=av_synih)")
+        if not cfg.results.get("dir"):
+            raise ValueError("config eval.av_only=results reads the AV run's committed results: set results.dir")
 
 
 def check_av_warp(cfg: DictConfig, synth: SynthSettings) -> None:

@@ -11,7 +11,7 @@ from typing import Any
 
 from synih.stages.common import run_dir, run_logger
 from synih.stages.inputs import av_warp, learned_depth, nvs_env_settings, stage_depth
-from synih.stages.policy import av_only_cameras, policy_trained_on, stage_policy
+from synih.stages.policy import av_only_cameras, policy_id, policy_trained_on, stage_policy
 from synih.stages.settings import EvalSettings, Trials
 from synih.stages.synthesizer import model_record, nvs_offline_metrics, synthesizer_dir
 
@@ -70,20 +70,29 @@ def evaluate(e: EvalSettings, policy_id: str, policy, transform, label: str, vid
 @dataclasses.dataclass
 class EvalRun:
     """What the evaluation of one view config ran: the view config's own trials (``direct``), the
-    AV-only policy's (``av_only``, for the two-stage protocol of a synthesized view) and the
-    synthesizer's held-out metrics with its measured ms/frame (``nvs``)."""
+    AV-only policy's (``av_only``, for the two-stage protocol of a synthesized view; ``av_only_from``:
+    the committed results file they were read from, if not run here) and the synthesizer's
+    held-out metrics with its measured ms/frame (``nvs``)."""
 
     direct: Any
     av_only: Any = None
+    av_only_from: str | None = None
     nvs: dict | None = None
     trained_on: dict = dataclasses.field(default_factory=dict)  # policy role -> :func:`trained_on` (None: unrecorded)
+    artifacts: dict = dataclasses.field(default_factory=dict)  # policy role -> its artifact hash
 
 
 def run_evaluations(e: EvalSettings) -> EvalRun:
     """Train or reuse every model the view config needs, then run its evaluations."""
     views, task = e.views.name, e.trials.task.name
+    run = EvalRun(direct=None)
+    if e.views.in_hand_source == "nvs" and e.av_only == "results":  # read first: a wrong file fails before any work
+        run.artifacts["av_only"] = policy_id(e.policy, av_only_cameras(e.policy))
+        path, run.av_only, run.trained_on["av_only"] = committed_av_only(e, run.artifacts["av_only"])
+        run.av_only_from = str(path)
+        print(f"[eval] AV-only trials read from {path}")
     policy_dir = stage_policy(e.policy)
-    run = EvalRun(direct=None, trained_on={"policy": policy_trained_on(policy_dir)})
+    run.trained_on["policy"], run.artifacts["policy"] = policy_trained_on(policy_dir), policy_dir.parent.name
     if e.views.in_hand_source == "nvs":
         nvs_dir = synthesizer_dir(e.synth)  # its metrics, and which synthesizer it is (a results file outlives its run)
         run.nvs = {**nvs_offline_metrics(e.synth, nvs_dir), "artifact": nvs_dir.parent.name,
@@ -100,12 +109,55 @@ def run_evaluations(e: EvalSettings) -> EvalRun:
         closed = closed_loop_synthesis(eval_trials(e.trials)["seeds"], run.direct.success, run.direct.synthesis_psnr)
         if closed is not None:  # the recorded trials: the view along the states the policy reached
             run.nvs["closed_loop"] = closed
+        if run.av_only is not None:  # read from the AV run's committed results
+            return run
         # The two-stage protocol's first stage, after the direct trials: a sweep's `views=av` job
         # may be running this very evaluation, and waiting on its cache lock first would idle.
         av_dir = stage_policy(e.policy, av_only_cameras(e.policy))
         run.trained_on["av_only"] = policy_trained_on(av_dir)
+        run.artifacts["av_only"] = av_dir.parent.name
         run.av_only = evaluate(e, av_dir.parent.name, av_dir, None, f"eval {task} AV-only")
     return run
+
+
+def committed_av_only(e: EvalSettings, av_policy: str):
+    """``eval.av_only=results``: the two-stage protocol's AV-only trials from the committed results of
+    this setup's AV run (``results.dir``'s ``<profile>/<task>/av[.seed<K>].json``), so a machine without
+    the AV policy skips training and evaluating it again. The file must be that run's: the same task,
+    backbone, profile, training seed, evaluation seeds, repeats and episode limit, and the same AV
+    policy (``av_policy``, its artifact hash) where it records one. Returns (path, ``Evaluation``,
+    the file's ``trained_on.policy``)."""
+    import json
+
+    import numpy as np
+
+    from synih.experiment import training_seed
+    from synih.report import published_path
+    from synih.rollout import Evaluation, TrialError
+
+    t = e.trials
+    path = published_path(e.results_dir, e.profile, t.task.name, "av", int(e.policy.seed), e.results_arm)
+    if not path.is_file():
+        raise FileNotFoundError(f"eval.av_only=results: {path} not found; expected the AV run's results "
+                                f"(run views=av seed={e.policy.seed} results.dir={e.results_dir} first, or eval.av_only=run)")
+    try:
+        r = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"eval.av_only=results: {path} is not a results.json ({err})") from None
+    want = {"task": t.task.name, "views": "av", "backbone": e.policy.backbone["name"], "profile": e.profile,
+            "training_seed": int(e.policy.seed), "seeds": eval_trials(t)["seeds"], "repeats": t.repeats,
+            "max_steps": t.max_steps}
+    have = {**r, "training_seed": training_seed(r)}
+    for key, value in want.items():
+        if have.get(key) != value:
+            raise ValueError(f"eval.av_only=results: {path} has {key}={have.get(key)!r}, this run's is {value!r}")
+    recorded = (r.get("artifacts") or {}).get("policy")
+    if recorded is not None and recorded != av_policy:
+        raise ValueError(f"eval.av_only=results: {path} was run by the AV policy {recorded}, this config's is {av_policy}")
+    trials = [[-1 if x is None else x for x in row] for row in r["success"]]
+    success = np.ma.masked_equal(np.asarray(trials, dtype=np.int64), -1)
+    errors = [TrialError(int(x["seed"]), int(x["repeat"]), str(x["message"])) for x in r.get("errors") or ()]
+    return path, Evaluation(success, errors, []), (r.get("trained_on") or {}).get("policy")
 
 
 def protocol_results(e: EvalSettings, run: EvalRun) -> dict:
@@ -115,12 +167,16 @@ def protocol_results(e: EvalSettings, run: EvalRun) -> dict:
 
     av_only = run.av_only
     views = e.views
-    return build_results(e.trials.task.name, views.name, e.policy.backbone["name"], eval_trials(e.trials)["seeds"],
-                         run.direct.success, av_only=av_only.success if av_only else None, nvs=run.nvs,
-                         errors=run.direct.errors, av_only_errors=av_only.errors if av_only else (),
-                         max_steps=e.trials.max_steps, profile=e.profile, in_hand_source=views.in_hand_source,
-                         label=views.label, policy_cameras=list(views.policy_cameras), training_seed=int(e.policy.seed),
-                         trained_on=run.trained_on, **pose_noise_fields(e), **depth_noise_fields(e))
+    results = build_results(e.trials.task.name, views.name, e.policy.backbone["name"], eval_trials(e.trials)["seeds"],
+                            run.direct.success, av_only=av_only.success if av_only else None, nvs=run.nvs,
+                            errors=run.direct.errors, av_only_errors=av_only.errors if av_only else (),
+                            max_steps=e.trials.max_steps, profile=e.profile, in_hand_source=views.in_hand_source,
+                            label=views.label, policy_cameras=list(views.policy_cameras),
+                            training_seed=int(e.policy.seed), trained_on=run.trained_on, artifacts=run.artifacts,
+                            **pose_noise_fields(e), **depth_noise_fields(e))
+    if run.av_only_from:
+        results["protocols"]["two_stage"]["av_only"]["from"] = run.av_only_from
+    return results
 
 
 def report_results(e: EvalSettings, results: dict, videos=()) -> Path:

@@ -75,6 +75,18 @@ def policy_configs(s: PolicySettings, cameras: tuple[str, ...] | None = None):
     return policy_cfg, trainer_cfg
 
 
+def policy_id(s: PolicySettings, cameras: tuple[str, ...]) -> str:
+    """The artifact hash of the policy :func:`stage_policy` trains on ``cameras``, without training
+    it: what names its evaluations (:func:`synih.eval_cache.eval_spec`). Cameras without the
+    in-hand one only: those policies never train on synthesized views."""
+    from synih import keys
+    from synih.artifacts import Artifact
+
+    if keys.EYE_IN_HAND in cameras:
+        raise ValueError(f"policy_id: cameras {cameras} read the in-hand view; train it with stage_policy")
+    return Artifact(s.artifacts.root, "policy", policy_spec(s, tuple(cameras), demos_buffer(s.demos)[1])).hash
+
+
 def stage_policy(s: PolicySettings, cameras: tuple[str, ...] | None = None) -> Path:
     """Train (or reuse) the policy reading ``cameras`` (default: the view config's
     ``policy_cameras``), so view configs with the same cameras (the real or the synthesized

@@ -217,6 +217,7 @@ class EvalSettings:
     videos: int  # the first trials recorded
     pose_noise: dict  # ``eval.pose_noise``: hand-eye calibration error
     depth_noise: dict  # ``eval.depth_noise``: a real RGB-D camera's depth error
+    av_only: str  # ``eval.av_only``: the two-stage protocol's AV-only trials run here, or read from results.dir
     results_dir: str | None  # also publish results.json here
     results_arm: str | None  # a variant beyond the paper's setup, kept apart
     profile: str | None
@@ -280,6 +281,7 @@ def settings_from(cfg: DictConfig) -> Settings:
     policy = dataclasses.replace(policy, synth=synth)
     evaluation = EvalSettings(policy=policy, synth=synth, trials=trials, videos=int(e.videos),
                               pose_noise=plain(e.get("pose_noise")) or {}, depth_noise=plain(e.get("depth_noise")) or {},
+                              av_only=str(e.get("av_only") or "run"),
                               results_dir=cfg.results.get("dir"), results_arm=cfg.results.get("arm"), profile=profile)
     return Settings(stage=cfg.stage, seed=cfg.seed, threads=cfg.get("threads"), device=str(cfg.device), demos=demos,
                     policy=policy, synth=synth, eval=evaluation)

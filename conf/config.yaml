@@ -113,7 +113,8 @@ eval:
   retries: 2          # re-runs of a batch whose eval worker died; then its trials are errors, not failures
   av_only: run        # the two-stage protocol's AV-only trials: run (train or reuse the AV policy and its
                       #   evaluation here) | results (read them from results.dir's committed AV run of this
-                      #   setup, <profile>/<task>/av[.seed<K>].json: a machine without the AV policy skips it)
+                      #   setup, <profile>/<task>/av[.seed<K>].json: a machine without the AV policy skips it;
+                      #   view configs without the two-stage protocol ignore it)
   videos: 2           # first N trials -> videos/seed<S>_repeat<R>.mp4 (agent view | real in-hand | synthesized)
   nvs_frames: 256     # held-out frames for the NVS PSNR / SSIM
   nvs_hide_gripper: 0.5  # also score them with the gripper covered in the agent view (this fraction of the height; null: skip)

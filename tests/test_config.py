@@ -94,12 +94,13 @@ def test_a_recording_is_reprojected_from_its_recorded_depth_at_its_recorded_size
     check_config(_compose("views=av_synih", "task=strawberry", "nvs.model.av_source_size=0"))
 
 
-def test_only_a_synthesized_view_reads_its_av_only_trials_from_the_committed_results():
+def test_av_only_from_results_is_the_two_stage_protocols_and_other_view_configs_ignore_it():
     from synih.stages.checks import check_config
 
-    with pytest.raises(ValueError, match="views=av_gtih runs no two-stage protocol"):
-        check_config(_compose("views=av_gtih", "eval.av_only=results", "results.dir=results"))
-    assert check_config(_compose("views=av_synih", "eval.av_only=results", "results.dir=results")).eval.av_only == "results"
+    for views in ("av", "av_gtih", "av_synih"):  # one sweep over the view configs can set it
+        settings = check_config(_compose(f"views={views}", "eval.av_only=results", "results.dir=results"))
+        assert settings.eval.av_only == "results"
+    assert check_config(_compose()).eval.av_only == "run"
 
 
 ONPOLICY = [

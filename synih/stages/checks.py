@@ -101,16 +101,13 @@ def check_config(cfg: DictConfig) -> Settings:
 
 
 def check_av_only(cfg: DictConfig) -> None:
-    """``eval.av_only``: run, or results where there is a two-stage protocol and a results.dir to read."""
+    """``eval.av_only``: run, or results with a results.dir to read them from (view configs without
+    the two-stage protocol ignore it, so one sweep over view configs can set it)."""
     value = cfg.eval.get("av_only", "run")
     if value not in AV_ONLY_SOURCES:
         raise ValueError(f"config eval.av_only={value!r}: expected one of {AV_ONLY_SOURCES}")
-    if value == "results":
-        if cfg.views.get("in_hand_source") != "nvs":
-            raise ValueError(f"config eval.av_only=results: views={cfg.views.name} runs no two-stage protocol "
-                             "(its AV-only trials are for a synthesized in-hand view: views=av_synih)")
-        if not cfg.results.get("dir"):
-            raise ValueError("config eval.av_only=results reads the AV run's committed results: set results.dir")
+    if value == "results" and not cfg.results.get("dir"):
+        raise ValueError("config eval.av_only=results reads the AV run's committed results: set results.dir")
 
 
 def check_av_warp(cfg: DictConfig, synth: SynthSettings) -> None:

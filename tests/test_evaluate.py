@@ -298,3 +298,43 @@ def test_cli_selects_the_slurm_launcher():
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "SlurmLauncher" in out.stdout and "gpus_per_node: 1" in out.stdout
+
+
+def test_committed_av_only_trials_are_read_from_the_av_run_of_the_same_setup_and_nothing_else(tmp_path):
+    """``eval.av_only=results``: the AV-only trials (errored ones masked) come from the committed
+    ``av.seed<K>.json`` of the same setup; another policy, other seeds or a malformed file is a
+    one-line error naming the file."""
+    import dataclasses
+
+    from hydra import compose, initialize_config_dir
+
+    from synih.report import publish
+    from synih.stages.evaluation import committed_av_only
+    from synih.stages.settings import settings_from
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["profile=smoke", "views=av_synih", "seed=1",
+                                                       f"results.dir={tmp_path}", "eval.av_only=results"])
+    e = dataclasses.replace(settings_from(cfg).eval, profile="smoke")  # the profile's name is Hydra's runtime choice
+    seeds, reps, limit = list(range(e.trials.num_seeds)), e.trials.repeats, e.trials.max_steps
+    with pytest.raises(FileNotFoundError, match="av.seed1.json not found; expected the AV run's results"):
+        committed_av_only(e, "abc")
+    av = np.ma.array(np.ones((len(seeds), reps), dtype=int), mask=np.zeros((len(seeds), reps)))
+    av[0, 0], av.mask[-1, -1] = 0, True
+    res = build_results("lift", "av", "fmp", seeds, av, errors=[(seeds[-1], reps - 1, "worker died")], max_steps=limit,
+                        profile="smoke", training_seed=1, artifacts={"policy": "abc"}, trained_on={"policy": {"precision": "fp32"}})
+    path = publish(res, tmp_path, "smoke")
+    assert path == tmp_path / "smoke" / "lift" / "av.seed1.json"
+    found, ev, trained = committed_av_only(e, "abc")
+    assert found == path and trained == {"precision": "fp32"}
+    assert ev.success.tolist() == av.tolist() and ev.errors == [(seeds[-1], reps - 1, "worker died")]
+    with pytest.raises(ValueError, match="was run by the AV policy abc, this config's is xyz"):
+        committed_av_only(e, "xyz")
+    for change, message in [({"seeds": seeds[1:]}, "has seeds="), ({"training_seed": 2}, "has training_seed=2"),
+                            ({"success": [[1]]}, "success is not per seed a list of")]:
+        path.write_text(json.dumps({**res, **change}))
+        with pytest.raises(ValueError, match=message):
+            committed_av_only(e, "abc")
+    path.write_text("{")
+    with pytest.raises(ValueError, match="is not a results.json"):
+        committed_av_only(e, "abc")

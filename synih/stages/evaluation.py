@@ -154,9 +154,15 @@ def committed_av_only(e: EvalSettings, av_policy: str):
     recorded = (r.get("artifacts") or {}).get("policy")
     if recorded is not None and recorded != av_policy:
         raise ValueError(f"eval.av_only=results: {path} was run by the AV policy {recorded}, this config's is {av_policy}")
-    trials = [[-1 if x is None else x for x in row] for row in r["success"]]
-    success = np.ma.masked_equal(np.asarray(trials, dtype=np.int64), -1)
-    errors = [TrialError(int(x["seed"]), int(x["repeat"]), str(x["message"])) for x in r.get("errors") or ()]
+    try:
+        trials = np.asarray([[-1 if x is None else x for x in row] for row in r["success"]], dtype=np.int64)
+        errors = [TrialError(int(x["seed"]), int(x["repeat"]), str(x["message"])) for x in r.get("errors") or ()]
+    except (KeyError, TypeError, ValueError):
+        trials, errors = None, None
+    if trials is None or trials.shape != (len(want["seeds"]), t.repeats) or not np.isin(trials, (-1, 0, 1)).all():
+        raise ValueError(f"eval.av_only=results: {path}: success is not per seed a list of {t.repeats} trials "
+                         "(0, 1, or null where one errored)")
+    success = np.ma.masked_equal(trials, -1)
     return path, Evaluation(success, errors, []), (r.get("trained_on") or {}).get("policy")
 
 

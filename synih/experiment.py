@@ -33,7 +33,8 @@ def training_seed(result: dict) -> int:
 
 def trials(success: list[list]) -> np.ma.MaskedArray:
     """A result's per-trial ``success`` lists (None: errored) as a masked [seeds, repeats] array."""
-    return np.ma.masked_invalid(np.array(success, dtype=float)).astype(int)
+    values = np.ma.masked_invalid(np.array(success, dtype=float))
+    return np.ma.array(values.filled(0).astype(int), mask=np.ma.getmaskarray(values))
 
 
 def by_seed(results: list[dict]) -> dict[tuple[str, int], dict[str, dict]]:

@@ -131,7 +131,7 @@ def committed_av_only(e: EvalSettings, av_policy: str):
 
     import numpy as np
 
-    from synih.experiment import training_seed
+    from synih.experiment import training_seed, trials
     from synih.report import published_path
     from synih.rollout import Evaluation, TrialError
 
@@ -155,14 +155,13 @@ def committed_av_only(e: EvalSettings, av_policy: str):
     if recorded is not None and recorded != av_policy:
         raise ValueError(f"eval.av_only=results: {path} was run by the AV policy {recorded}, this config's is {av_policy}")
     try:
-        trials = np.asarray([[-1 if x is None else x for x in row] for row in r["success"]], dtype=np.int64)
+        success = trials(r["success"])
         errors = [TrialError(int(x["seed"]), int(x["repeat"]), str(x["message"])) for x in r.get("errors") or ()]
     except (KeyError, TypeError, ValueError):
-        trials, errors = None, None
-    if trials is None or trials.shape != (len(want["seeds"]), t.repeats) or not np.isin(trials, (-1, 0, 1)).all():
+        success = errors = None
+    if success is None or success.shape != (len(want["seeds"]), t.repeats) or not np.isin(success.compressed(), (0, 1)).all():
         raise ValueError(f"eval.av_only=results: {path}: success is not per seed a list of {t.repeats} trials "
                          "(0, 1, or null where one errored)")
-    success = np.ma.masked_equal(trials, -1)
     return path, Evaluation(success, errors, []), (r.get("trained_on") or {}).get("policy")
 
 

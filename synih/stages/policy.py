@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
-from synih.stages.collect import demos_buffer
+from synih.stages.collect import demos_buffer, ensure_demos
 from synih.stages.common import dataclass_from, train_logged
 from synih.stages.inputs import nvs_buffer
 from synih.stages.settings import PolicySettings, settings_from
@@ -81,10 +81,11 @@ def policy_id(s: PolicySettings, cameras: tuple[str, ...]) -> str:
     in-hand one only: those policies never train on synthesized views."""
     from synih import keys
     from synih.artifacts import Artifact
+    from synih.data.buffer import fingerprint
 
     if keys.EYE_IN_HAND in cameras:
         raise ValueError(f"policy_id: cameras {cameras} read the in-hand view; train it with stage_policy")
-    return Artifact(s.artifacts.root, "policy", policy_spec(s, tuple(cameras), demos_buffer(s.demos)[1])).hash
+    return Artifact(s.artifacts.root, "policy", policy_spec(s, tuple(cameras), fingerprint(ensure_demos(s.demos)))).hash
 
 
 def stage_policy(s: PolicySettings, cameras: tuple[str, ...] | None = None) -> Path:

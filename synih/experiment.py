@@ -32,8 +32,11 @@ def training_seed(result: dict) -> int:
 
 
 def trials(success: list[list]) -> np.ma.MaskedArray:
-    """A result's per-trial ``success`` lists (None: errored) as a masked [seeds, repeats] array."""
+    """A result's per-trial ``success`` lists (None: errored) as a masked [seeds, repeats] array;
+    a value other than 0, 1 or None is a ValueError, not a truncated success."""
     values = np.ma.masked_invalid(np.array(success, dtype=float))
+    if not np.isin(values.compressed(), (0, 1)).all():
+        raise ValueError(f"success holds {sorted(set(values.compressed()) - {0.0, 1.0})}, expected 0, 1 or null per trial")
     return np.ma.array(values.filled(0).astype(int), mask=np.ma.getmaskarray(values))
 
 

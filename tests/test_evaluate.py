@@ -331,7 +331,8 @@ def test_committed_av_only_trials_are_read_from_the_av_run_of_the_same_setup_and
     with pytest.raises(ValueError, match="was run by the AV policy abc, this config's is xyz"):
         committed_av_only(e, "xyz")
     for change, message in [({"seeds": seeds[1:]}, "has seeds="), ({"training_seed": 2}, "has training_seed=2"),
-                            ({"success": [[1]]}, "success is not per seed a list of")]:
+                            ({"success": [[1]]}, "success is not per seed a list of"),
+                            ({"success": [[0.5] * reps] * len(seeds)}, "success is not per seed a list of")]:
         path.write_text(json.dumps({**res, **change}))
         with pytest.raises(ValueError, match=message):
             committed_av_only(e, "abc")

@@ -129,8 +129,6 @@ def committed_av_only(e: EvalSettings, av_policy: str):
     the file's ``trained_on.policy``)."""
     import json
 
-    import numpy as np
-
     from synih.experiment import training_seed, trials
     from synih.report import published_path
     from synih.rollout import Evaluation, TrialError
@@ -159,7 +157,7 @@ def committed_av_only(e: EvalSettings, av_policy: str):
         errors = [TrialError(int(x["seed"]), int(x["repeat"]), str(x["message"])) for x in r.get("errors") or ()]
     except (KeyError, TypeError, ValueError):
         success = errors = None
-    if success is None or success.shape != (len(want["seeds"]), t.repeats) or not np.isin(success.compressed(), (0, 1)).all():
+    if success is None or success.shape != (len(want["seeds"]), t.repeats):
         raise ValueError(f"eval.av_only=results: {path}: success is not per seed a list of {t.repeats} trials "
                          "(0, 1, or null where one errored)")
     return path, Evaluation(success, errors, []), (r.get("trained_on") or {}).get("policy")

@@ -31,10 +31,13 @@ def load_curves(root: str | Path) -> list[dict]:
 
 
 def setting_cell(c: dict) -> str:
-    """A curve's setting as a table cell: its demonstrations, image size and observation horizon
-    where it records them, and its arm (a curve without either ran the task's defaults)."""
+    """A curve's setting as a table cell: its demonstrations, image size, observation horizon,
+    encoder width and batch size where it records them, and its arm (a curve without either ran
+    the task's defaults)."""
     s = c.get("setting")
     text = f"{s['num_demos']} demos, {s['image_size'][0]} px, obs {s['obs_horizon']}" if s else "task defaults"
+    if s and "width" in s:
+        text += f", width {s['width']}, batch {s['batch_size']}"
     return f"{text} ({c['arm']})" if c.get("arm") else text
 
 

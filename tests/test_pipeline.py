@@ -248,7 +248,8 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
     assert "[policy] reusing" in out and "trained" not in out  # keep_checkpoints is not in the key
     assert "[curve] step 10:" in out and (tmp_path / "curve" / "curve.png").stat().st_size > 0
     assert json.loads((tmp_path / "results" / "curves" / "smoke" / "lift" / "av_gtih.json").read_text()) == curve
-    assert curve["setting"] == {"num_demos": 3, "image_size": [32, 32], "obs_horizon": 2} and curve["arm"] is None
+    assert curve["setting"] == {"num_demos": 3, "image_size": [32, 32], "obs_horizon": 2, "width": 8,
+                                "batch_size": 8} and curve["arm"] is None
     # a setting beyond the task's defaults is kept apart under its arm, beside the default curve
     train_cli(data, results, "views=av_gtih", "stage=curve", "policy.train.keep_checkpoints=5", "results.arm=wide",
               f"hydra.run.dir={tmp_path / 'curve_arm'}")

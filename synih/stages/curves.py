@@ -56,7 +56,8 @@ def stage_curve(e: EvalSettings) -> Path:
 
 
 def curve_setting(e: EvalSettings) -> dict:
-    """What the policy learned from, the knobs a curve is read against: its demonstrations, image
-    size (px) and observation horizon."""
+    """What the policy learned from and how big it is, the knobs a curve is read against: its
+    demonstrations, image size (px), observation horizon, encoder base width and batch size."""
+    v = e.policy.values
     return {"num_demos": e.policy.demos.num_demos, "image_size": list(e.policy.demos.image_hw),
-            "obs_horizon": int(e.policy.values["obs_horizon"])}
+            "obs_horizon": int(v["obs_horizon"]), "width": int(v["width"]), "batch_size": int(v["batch_size"])}

@@ -24,7 +24,17 @@ from pathlib import Path
 
 import numpy as np
 
-from synih.experiment import AV_RETRY, CONTROL_ORDER, TWO_STAGE_GTIH, aggregate, by_seed, controls, entry, training_seed
+from synih.experiment import (
+    AV_RETRY,
+    CONTROL_ORDER,
+    TWO_STAGE_GTIH,
+    aggregate,
+    by_seed,
+    controls,
+    entry,
+    training_seed,
+    trials,
+)
 from synih.files import atomic_path, write_text
 
 SOURCE_ORDER = {"none": 0, "render": 1, "nvs": 2}  # columns: no in-hand view, the real one, the synthesized one
@@ -179,6 +189,41 @@ def direct_recovery(results: list[dict]) -> dict[str, float | None]:
     return out
 
 
+RECOVERY_LEVEL, RECOVERY_RESAMPLES = 0.90, 2000  # the direct recovery's interval: its level and bootstrap draws
+
+
+def recovery_interval(results: list[dict], level: float = RECOVERY_LEVEL, resamples: int = RECOVERY_RESAMPLES,
+                      seed: int = 0) -> dict[str, tuple[float, float]]:
+    """task -> the ``level`` interval of its direct recovery over evaluation seeds, for the tasks
+    :func:`direct_recovery` gives a share for: a paired bootstrap that redraws the evaluation seeds
+    with replacement (one draw for every arm and training seed, which ran the same seeds) and takes
+    each draw's recovery of the means, as :func:`direct_recovery` does. A draw whose in-hand gain
+    is 0 or below has no share; it counts as -inf or inf by the sign of direct - AV, so an interval
+    that reaches such draws is unbounded on that side. It says how far the evaluation's finite
+    seeds move the share; the gain's std over training seeds says how far a retrain does."""
+    runs, rng, out = by_seed(results), np.random.default_rng(seed), {}
+    for task, share in sorted(direct_recovery(results).items()):
+        if share is None:
+            continue
+        seeds = sorted(s for (t, s), r in runs.items() if t == task and {"none", "render", "nvs"} <= r.keys())
+        # [source (nvs, none, render), training seed, evaluation seed, repeat]; NaN: an errored trial
+        per_trial = np.array([[trials(runs[(task, s)][source]["success"]).astype(float).filled(np.nan) for s in seeds]
+                              for source in ("nvs", "none", "render")])
+        draws = rng.integers(0, per_trial.shape[2], size=(resamples, per_trial.shape[2]))
+        rates = np.nanmean(per_trial[:, :, draws], axis=(3, 4)).mean(axis=1)  # [source, draw]
+        direct, av, gtih = rates
+        gain = gtih - av
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shares = np.where(gain > 1e-9, (direct - av) / gain, np.where(direct >= av, np.inf, -np.inf))
+        lo, hi = np.quantile(shares, [(1 - level) / 2, (1 + level) / 2], method="inverted_cdf")
+        out[task] = (float(lo), float(hi))
+    return out
+
+
+def _percent(x: float) -> str:
+    return "∞" if x == np.inf else "-∞" if x == -np.inf else f"{x:.0%}"
+
+
 def in_hand_gain(results: list[dict]) -> dict[str, tuple[float, float | None]]:
     """task -> the in-hand view's gain AV+GT-IH - AV: the mean over the training seeds both ran and
     its std over them (None with one seed)."""
@@ -247,6 +292,7 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
     full = max((len(c["training_seeds"]) for c in cells.values()), default=0)
     marked = full > 1
     recovery, gain = direct_recovery(results), in_hand_gain(results) if marked else {}
+    interval = recovery_interval(results) if recovery else {}
     tasks = sorted({t for t, _ in cells})
     rows = []
     for t in tasks:
@@ -256,7 +302,8 @@ def table_rows(results: list[dict]) -> tuple[list[str], list[list[str]]]:
             row.append("–" if g is None else f"{g[0]:+.2f}" + ("" if g[1] is None else f" ± {g[1]:.2f}"))
         if recovery:
             share = recovery.get(t)
-            row.append("–" if share is None else f"{share:.0%}")
+            row.append("–" if share is None else f"{share:.0%}"
+                       + (f" [{_percent(interval[t][0])}, {_percent(interval[t][1])}]" if t in interval else ""))
         cell = next((cells[(t, lab)] for lab in labels if (t, lab) in cells and cells[(t, lab)]["nvs"]), None)
         nvs = cell["nvs"] if cell else None
         row.append(synthesizer_label(nvs) if nvs else "–")
@@ -297,7 +344,9 @@ def format_results(results: list[dict]) -> str:
         lines.append("in-hand gain: AV+GT-IH - AV, mean ± std over the training seeds both ran")
     if "direct recovery" in header:
         lines.append(f"direct recovery: (AV+Syn-IH direct - AV) / (AV+GT-IH - AV), the share of the in-hand view's "
-                     f"gain kept when acting on synthesized views; – where that gain is under {GAIN_MIN:.2f}")
+                     f"gain kept when acting on synthesized views; – where that gain is under {GAIN_MIN:.2f}; "
+                     f"[lo, hi]: its {RECOVERY_LEVEL:.0%} interval over evaluation seeds (a paired bootstrap of the "
+                     f"seeds, {RECOVERY_RESAMPLES} draws; ∞ where a draw's gain reaches 0)")
     if any(c["errors"] for c in cells.values()):
         lines.append("(N err): trials whose eval worker kept crashing, left out of the rate (see results.json errors)")
     return "\n".join(lines)

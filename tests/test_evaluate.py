@@ -119,7 +119,7 @@ def test_report_table_csv_and_chart_from_a_sweep(tmp_path):
     assert ("| task | AV | AV+GT-IH | AV+Syn-IH | AV+Syn-IH (two-stage) | AV retry | two-stage GT-IH | direct recovery "
             "| synthesizer | NVS PSNR / SSIM | NVS ms/frame |") in table
     # AV retry: seed 0's failed repeat 1 retried by its repeat 0 (a success); two-stage GT-IH: AV or AV+GT-IH
-    assert ("| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.50 ± 0.00 | 0.75 ± 0.25 | 100% "
+    assert ("| lift | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.50 ± 0.00 | 0.75 ± 0.25 | 100% [100%, 100%] "
             "| reprojected | 21.00 dB / 0.800 | 5.0 |") in table
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].startswith("task,config,training_seed") and len(rows) == 1 + 6 * 2  # per seed, then over seeds
@@ -148,7 +148,7 @@ def test_published_results_regenerate_the_table_from_the_committed_layout(tmp_pa
     assert len(loaded) == 3 and check_consistency(loaded) == []
     main([str(tmp_path / "cpu"), "--out", str(tmp_path / "report")])
     table = (tmp_path / "report" / "results.md").read_text()
-    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.50 ± 0.00 | 0.75 ± 0.25 | 100% |" in table
+    assert "| can | 0.25 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.75 ± 0.25 | 0.50 ± 0.00 | 0.75 ± 0.25 | 100% [100%, 100%] |" in table
     with pytest.raises(FileNotFoundError, match="no results.json"):
         load_results(tmp_path / "report")
 
@@ -170,13 +170,44 @@ def test_direct_recovery_is_the_share_of_the_in_hand_gain_kept_and_blank_for_sma
     shares = direct_recovery(results)
     assert shares["can"] == pytest.approx(-1 / 3) and shares["lift"] == pytest.approx(1.0) and shares["stack"] is None
     table = format_results(results)
-    assert "| can | 0.25 ± 0.25 | 1.00 ± 0.00 | 0.00 ± 0.00 | 0.25 ± 0.25 | 0.50 ± 0.00 | 1.00 ± 0.00 | -33% |" in table
-    assert "| lift | 0.75 ± 0.25 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 100% |" in table
+    assert "| can | 0.25 ± 0.25 | 1.00 ± 0.00 | 0.00 ± 0.00 | 0.25 ± 0.25 | 0.50 ± 0.00 | 1.00 ± 0.00 | -33% [-100%, 0%] |" in table
+    assert "| lift | 0.75 ± 0.25 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 100% [100%, ∞] |" in table
     assert "| stack | 1.00 ± 0.00 | 1.00 ± 0.00 | 0.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | 1.00 ± 0.00 | – |" in table
+    # can's evaluation seeds keep -1 and 0 of the gain, lift's seed 0 has no gain (an unbounded share)
     assert direct_recovery(results[:2]) == {}  # no synthesized view: no column
     more_av = build_results("can", "av", "fmp", seeds, np.array([[1, 1], [1, 1]]), in_hand_source="none", training_seed=1)
     assert direct_recovery([*results[:3], more_av])["can"] == pytest.approx(-1 / 3)  # seed 1 ran AV alone: left out
     assert "direct recovery" not in format_results(results[:2])
+
+
+def test_recovery_interval_redraws_the_evaluation_seeds_alike_in_every_arm_and_training_seed():
+    from synih.report import direct_recovery, recovery_interval
+
+    seeds = [0, 1]
+
+    def one_seed(k, av, gtih, synih):
+        return [build_results("can", "av", "fmp", seeds, np.array(av), in_hand_source="none", training_seed=k),
+                build_results("can", "av_gtih", "fmp", seeds, np.array(gtih), in_hand_source="render", training_seed=k),
+                build_results("can", "av_synih", "fmp", seeds, np.array(synih), av_only=np.array(av),
+                              in_hand_source="nvs", nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 5.0},
+                              training_seed=k)]
+
+    # evaluation seed 0 keeps all of the gain at both training seeds, seed 1 none of it: a draw of
+    # seeds (0, 0) keeps 100 %, (1, 1) 0 %, a mixed one 50 %; a draw that redrew the seeds apart per
+    # arm or training seed would give other shares (e.g. 1/3 or 2/3)
+    results = one_seed(0, [[0, 0], [0, 0]], [[1, 1], [1, 1]], [[1, 1], [0, 0]]) \
+        + one_seed(1, [[0, 0], [0, 0]], [[1, 1], [1, 1]], [[1, 1], [0, 0]])
+    assert direct_recovery(results)["can"] == pytest.approx(0.5)
+    assert recovery_interval(results) == {"can": (0.0, 1.0)}
+    assert recovery_interval(results, level=0.2) == {"can": (0.5, 0.5)}  # the middle 20 %: the mixed draws
+    assert recovery_interval(results) == recovery_interval(results)  # a fixed draw: the same table every time
+    # every evaluation seed alike: no spread
+    same = one_seed(0, [[0, 0], [0, 0]], [[1, 1], [1, 1]], [[1, 0], [1, 0]])
+    assert recovery_interval(same) == {"can": (0.5, 0.5)}
+    # a draw without gain (evaluation seed 1 here) makes the share unbounded above
+    flat = one_seed(0, [[0, 0], [1, 1]], [[1, 1], [1, 1]], [[1, 1], [1, 1]])
+    lo, hi = recovery_interval(flat)["can"]
+    assert lo == pytest.approx(1.0) and hi == np.inf
 
 
 def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_spread(tmp_path):
@@ -207,7 +238,7 @@ def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_s
     recovery = (direct.mean() - av.mean()) / (gt.mean() - av.mean())
     assert (f"| can | {av.mean():.2f} ± {av.std():.2f} | {gt.mean():.2f} ± {gt.std():.2f} | "
             f"{direct.mean():.2f} ± {direct.std():.2f} |") in table
-    assert f"| {recovery:.0%} |" in table and "mean ± std over policy training seeds (3 per cell)" in table
+    assert f"| {recovery:.0%} [" in table and "mean ± std over policy training seeds (3 per cell)" in table
     assert "policy training: fp32 on CPU X (training seed 1, 2); unrecorded (training seed 0)" in table
     assert "| 20.00–21.00 dB / 0.700–0.800 |" in table  # the seeds' synthesizers differ: their range
     partial = format_results([r for r in loaded if (r["views"], r.get("training_seed")) != ("av_synih", 2)])

@@ -266,7 +266,8 @@ def test_stage_curve_evaluates_each_kept_checkpoint_and_its_last_point_is_the_tr
     assert report.returncode == 0, report.stderr[-2000:]
     table = (tmp_path / "results" / "curves" / "curves.md").read_text()
     assert "| lift | " in table and "step 10" in table and "step 20" in table
-    assert "| 3 demos, 32 px, obs 2 | " in table and "| 3 demos, 32 px, obs 2 (wide) | " in table
+    assert "| 3 demos, 32 px, obs 2, width 8, batch 8 | " in table
+    assert "| 3 demos, 32 px, obs 2, width 8, batch 8 (wide) | " in table
 
 
 @pytest.mark.slow

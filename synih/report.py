@@ -200,15 +200,18 @@ def recovery_interval(results: list[dict], level: float = RECOVERY_LEVEL, resamp
     each draw's recovery of the means, as :func:`direct_recovery` does. A draw whose in-hand gain
     is 0 or below has no share; it counts as -inf or inf by the sign of direct - AV, so an interval
     that reaches such draws is unbounded on that side. It says how far the evaluation's finite
-    seeds move the share; the gain's std over training seeds says how far a retrain does."""
+    seeds move the share; the gain's std over training seeds says how far a retrain does. A task
+    whose arms ran other evaluation seeds or repeats has no interval."""
     runs, rng, out = by_seed(results), np.random.default_rng(seed), {}
     for task, share in sorted(direct_recovery(results).items()):
         if share is None:
             continue
         seeds = sorted(s for (t, s), r in runs.items() if t == task and {"none", "render", "nvs"} <= r.keys())
-        # [source (nvs, none, render), training seed, evaluation seed, repeat]; NaN: an errored trial
-        per_trial = np.array([[trials(runs[(task, s)][source]["success"]).astype(float).filled(np.nan) for s in seeds]
-                              for source in ("nvs", "none", "render")])
+        arrays = [[trials(runs[(task, s)][source]["success"]).astype(float).filled(np.nan) for s in seeds]
+                  for source in ("nvs", "none", "render")]
+        if len({a.shape for row in arrays for a in row}) > 1:
+            continue  # not one set of evaluation seeds and repeats (check_consistency names it): no pairing
+        per_trial = np.array(arrays)  # [source (nvs, none, render), training seed, evaluation seed, repeat]; NaN: errored
         draws = rng.integers(0, per_trial.shape[2], size=(resamples, per_trial.shape[2]))
         rates = np.nanmean(per_trial[:, :, draws], axis=(3, 4)).mean(axis=1)  # [source, draw]
         direct, av, gtih = rates

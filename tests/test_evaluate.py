@@ -208,6 +208,10 @@ def test_recovery_interval_redraws_the_evaluation_seeds_alike_in_every_arm_and_t
     flat = one_seed(0, [[0, 0], [1, 1]], [[1, 1], [1, 1]], [[1, 1], [1, 1]])
     lo, hi = recovery_interval(flat)["can"]
     assert lo == pytest.approx(1.0) and hi == np.inf
+    # arms on other repeats cannot be redrawn in pairs: no interval, the share stays
+    fewer = [*same[:2], build_results("can", "av_synih", "fmp", seeds, np.array([[1], [1]]), av_only=np.array([[0], [0]]),
+                                      in_hand_source="nvs", nvs={"psnr": 20.0, "ssim": 0.8, "ms_per_frame": 5.0})]
+    assert direct_recovery(fewer)["can"] == pytest.approx(1.0) and recovery_interval(fewer) == {}
 
 
 def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_spread(tmp_path):

@@ -22,7 +22,7 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
-from synih import records_report, report
+from synih import arms_report, records_report, report
 from synih.files import write_text
 
 
@@ -31,7 +31,7 @@ def _results(folder: Path) -> str:
 
 
 def _arms(folder: Path) -> str:
-    return report.arms_table(report.arm_rows(report.load_arms(folder.parent, folder.name)))
+    return arms_report.arms_table(arms_report.arm_rows(arms_report.load_arms(folder.parent, folder.name)))
 
 
 def _curves(folder: Path) -> str:

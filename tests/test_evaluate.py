@@ -258,7 +258,8 @@ def test_training_seeds_are_published_apart_and_the_table_shows_their_mean_and_s
 
 
 def test_arms_table_compares_each_arm_to_the_default_arms_gap(tmp_path):
-    from synih.report import arm_rows, arms_bars, load_arms, main, publish
+    from synih.arms_report import arm_rows, arms_bars, load_arms
+    from synih.report import main, publish
 
     seeds = [0, 1]
     av = np.array([[1, 0], [0, 0]])  # 0.25; the default arm's AV+GT-IH 0.75: a gain of 0.50

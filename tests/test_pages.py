@@ -5,9 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from synih.arms_report import arm_rows, arms_table, load_arms
 from synih.evaluate import build_results
 from synih.pages import blocks, check_pages, write_pages
-from synih.report import arm_rows, arms_table, format_results, load_arms, load_results, main, publish
+from synih.report import format_results, load_results, main, publish
 
 ROOT = Path(__file__).resolve().parents[1]
 
